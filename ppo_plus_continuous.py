@@ -1,0 +1,616 @@
+# PPO+ for continuous control: "Revisiting Proximal Policy Optimization" (Algorithm 1, §4, Tables 1-2).
+# CleanRL-style single file: everything PPO+ does, and every ablation flag of Figures 6-9, is in here.
+# Usage, flags and what is logged: README.md.
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass
+from types import SimpleNamespace
+from typing import Optional
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for --capture-video
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda will be used when it is available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "ppo-plus"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to record videos of the first evaluation episode of each evaluation (in `videos/{run_name}`)"""
+    save_model: bool = False
+    """whether to save the agent to `runs/{run_name}/{exp_name}.cleanrl_model` at the end of training"""
+    eval_checkpoint: Optional[str] = None
+    """path of a saved model: evaluate it deterministically for --eval-episodes episodes and exit"""
+    progress_bar: bool = True
+    """whether to show a progress bar with step, SPS and the last return"""
+
+    # Algorithm specific arguments (defaults: the paper's Table 2)
+    env_id: str = "Hopper-v5"
+    """the id of the environment (MuJoCo-v5, or DM-Control as `dm_control/dog-stand-v0`)"""
+    total_timesteps: int = 1000000
+    """total timesteps of the experiments"""
+    learning_rate: float = 3e-4
+    """the learning rate of the actor, the critics and the temperature (Adam)"""
+    num_envs: int = 1
+    """the number of parallel game environments"""
+    num_steps: int = 5000
+    """env steps per update, summed over all envs (Algorithm 1, N_e)"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.5
+    """the lambda of the soft GAE (0: the one-step advantage of eq. 5, "no GAE" of Fig. 7; Fig. 9)"""
+    minibatch_size: int = 250
+    """the minibatch size of both the critic and the actor updates"""
+    update_epochs: int = 10
+    """the number of epochs per update; each is one critic pass over B, then one actor pass over D"""
+    clip_coef: float = 0.25
+    """the PPO surrogate clipping coefficient"""
+    max_grad_norm: float = 0.5
+    """the maximum norm of the actor's gradient"""
+    buffer_size: int = 50000
+    """the capacity of the critic's FIFO replay buffer B (Fig. 8)"""
+    num_critics: int = 2
+    """the number of independently trained Q-critics (1: the single-critic ablation of Fig. 7)"""
+    num_action_samples: int = 10
+    """the number of actions a' ~ pi(.|s) averaged in the soft value V(s) (eq. 5)"""
+    hidden_size: int = 256
+    """the width of the two hidden layers of the actor and of each critic"""
+    alpha: Optional[float] = None
+    """a fixed entropy temperature; by default it is tuned automatically, starting at 1.0"""
+    target_entropy_scale: float = 1.0
+    """the target entropy of the temperature tuning is -scale * action_dim"""
+    alpha_min: float = 1e-3
+    """the lower bound of the tuned temperature"""
+    eval_every: int = 20000
+    """evaluate the deterministic policy every this many env steps"""
+    eval_episodes: int = 10
+    """the number of evaluation episodes"""
+
+    # Ablations (each flag touches one place in the code)
+    bounded_actions: bool = True
+    """tanh-bounded Gaussian actor (§4.1); --no-bounded-actions: plain Gaussian clipped on its way into the env (Fig. 6)"""
+    off_policy_critic: bool = True
+    """critics train on the replay buffer (§4.2); --no-off-policy-critic: only on the current rollout (Fig. 6)"""
+    min_target: bool = False
+    """bootstrap every critic from the min over the critics (Fig. 7)"""
+    layer_norm: bool = True
+    """LayerNorm after each hidden layer of actor and critics; --no-layer-norm ablates it (Fig. 6)"""
+    entropy: bool = True
+    """the maximum-entropy objective (§4.3); --no-entropy sets alpha = 0 with no tuning (Fig. 6)"""
+
+
+def check_args(args: Args) -> None:
+    """Refuses flag values that cannot work, with one line each, before anything is built."""
+    problems = [
+        (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
+        (args.num_steps % args.num_envs != 0, "--num-steps must be divisible by --num-envs"),
+        (args.num_steps % args.minibatch_size != 0,
+         f"--num-steps {args.num_steps} is not divisible into minibatches of --minibatch-size {args.minibatch_size}"),
+        (args.minibatch_size < 1 or args.num_envs < 1, "--minibatch-size and --num-envs must be positive"),
+        (args.buffer_size < args.num_steps,
+         f"--buffer-size {args.buffer_size} must hold at least one rollout (--num-steps {args.num_steps})"),
+        (args.num_critics < 1, "--num-critics must be at least 1"),
+        (args.min_target and args.num_critics < 2, "--min-target needs --num-critics 2 or more"),
+        (args.num_action_samples < 1, "--num-action-samples must be at least 1"),
+        (args.update_epochs < 1, "--update-epochs must be at least 1"),
+        (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
+        (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
+        (args.alpha is not None and not args.entropy, "--alpha and --no-entropy contradict each other"),
+        (args.alpha is not None and args.alpha < 0, "--alpha must be non-negative"),
+        (args.eval_every < 1 or args.eval_episodes < 1, "--eval-every and --eval-episodes must be positive"),
+    ]
+    for failed, message in problems:
+        if failed:
+            raise SystemExit(f"error: {message}")
+
+
+# ---------------------------------------------------------------- environments
+def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
+    """One env with float32 observations; DM-Control tasks come through shimmy with flattened observations."""
+    try:
+        if env_id.startswith("dm_control/"):
+            import shimmy
+
+            gym.register_envs(shimmy)
+        env = gym.make(env_id, render_mode=render_mode)
+    except gym.error.Error as e:
+        raise SystemExit(f"error: cannot make --env-id {env_id!r}: {e}")
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise SystemExit(f"error: {env_id} has a {type(env.action_space).__name__} action space; PPO+ needs a continuous Box")
+    if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
+        raise SystemExit(f"error: {env_id} has unbounded actions; PPO+ rescales actions to finite Box bounds")
+    if isinstance(env.observation_space, gym.spaces.Dict):
+        env = gym.wrappers.FlattenObservation(env)
+    space = env.observation_space
+    float32_space = gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
+    env = gym.wrappers.TransformObservation(env, lambda obs: obs.astype(np.float32), float32_space)
+    return gym.wrappers.RecordEpisodeStatistics(env)
+
+
+def make_vector_env(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
+    """SAME_STEP autoreset: a done step returns the reset observation and the true final one in infos,
+    so no transition ever starts from a final observation or ignores its action."""
+    return gym.vector.SyncVectorEnv(
+        [lambda: make_env(env_id) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+
+
+# ---------------------------------------------------------------- networks
+class BatchedLinear(nn.Module):
+    """`n` independent linear layers applied as one batched matmul: [B, in] or [n, B, in] -> [n, B, out]."""
+
+    def __init__(self, n: int, fan_in: int, fan_out: int, std: float):
+        super().__init__()
+        weight = torch.empty(n, fan_in, fan_out)
+        for w in weight:
+            nn.init.orthogonal_(w, std)
+        self.weight = nn.Parameter(weight)
+        self.bias = nn.Parameter(torch.zeros(n, 1, fan_out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.matmul(x, self.weight) + self.bias
+
+
+class BatchedLayerNorm(nn.Module):
+    """LayerNorm with its own affine parameters for each of the `n` networks."""
+
+    def __init__(self, n: int, size: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(n, 1, size))
+        self.bias = nn.Parameter(torch.zeros(n, 1, size))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)
+
+
+def batched_mlp(n: int, fan_in: int, fan_out: int, hidden: int, layer_norm: bool, out_std: float) -> nn.Sequential:
+    """`n` MLPs fan_in -> hidden -> hidden -> fan_out with tanh activations and optional LayerNorm (Table 2)."""
+    layers = []
+    for size_in in (fan_in, hidden):
+        layers.append(BatchedLinear(n, size_in, hidden, std=math.sqrt(2)))
+        if layer_norm:
+            layers.append(BatchedLayerNorm(n, hidden))
+        layers.append(nn.Tanh())
+    layers.append(BatchedLinear(n, hidden, fan_out, std=out_std))
+    return nn.Sequential(*layers)
+
+
+LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
+
+
+class Actor(nn.Module):
+    """Gaussian over pre-squash samples u with state-dependent log-std; the policy's action is x = tanh(u)
+    (§4.1) or x = u (--no-bounded-actions), and the env receives x rescaled to the Box bounds."""
+
+    def __init__(self, obs_dim: int, action_space: gym.spaces.Box, hidden: int, layer_norm: bool, bounded: bool):
+        super().__init__()
+        act_dim = int(np.prod(action_space.shape))
+        self.net = batched_mlp(1, obs_dim, 2 * act_dim, hidden, layer_norm, out_std=0.01)
+        self.bounded = bounded
+        low = torch.as_tensor(action_space.low, dtype=torch.float32)
+        high = torch.as_tensor(action_space.high, dtype=torch.float32)
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
+        self.register_buffer("action_scale", (high - low) / 2)
+        self.register_buffer("action_bias", (high + low) / 2)
+
+    def forward(self, obs: torch.Tensor):
+        out = self.net(obs.reshape(-1, obs.shape[-1]))[0].reshape(*obs.shape[:-1], -1)
+        mean, log_std = out.chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def squash(self, u: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(u) if self.bounded else u
+
+    def log_prob(self, mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return policy_log_prob(mean, log_std, u, self.action_scale, self.bounded)
+
+    def sample(self, obs: torch.Tensor, num_samples: Optional[int] = None):
+        """u ~ N(mean, std) ([num_samples, B, A] when num_samples is given) and log pi of it."""
+        mean, log_std = self(obs)
+        shape = mean.shape if num_samples is None else (num_samples, *mean.shape)
+        u = mean + log_std.exp() * torch.randn(shape, device=mean.device)
+        return u, self.log_prob(mean, log_std, u)
+
+    def env_action(self, x: torch.Tensor) -> torch.Tensor:
+        """Policy action in [-1, 1] (unbounded: any real) -> env action; the unbounded one is clipped here only."""
+        return (self.action_bias + self.action_scale * x).clamp(self.action_low, self.action_high)
+
+
+class Critics(nn.Module):
+    """`num_critics` Q-networks Q_i(s, a) as one batched network, no target networks (Algorithm 1)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, num_critics: int, hidden: int, layer_norm: bool):
+        super().__init__()
+        self.net = batched_mlp(num_critics, obs_dim + act_dim, 1, hidden, layer_norm, out_std=1.0)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """[..., obs], [..., act] -> [num_critics, ...]"""
+        lead = obs.shape[:-1]
+        x = torch.cat([obs, action], dim=-1).reshape(-1, obs.shape[-1] + action.shape[-1])
+        return self.net(x).reshape(-1, *lead)
+
+
+# ---------------------------------------------------------------- the math of PPO+
+LOG2 = math.log(2.0)
+
+
+def policy_log_prob(mean, log_std, u, action_scale, bounded: bool) -> torch.Tensor:
+    """log pi(a|s) of the env action a = bias + scale * tanh(u), from the stored pre-tanh sample u (§4.1):
+    log N(u; mean, std) - sum log(1 - tanh(u)^2) - sum log(scale), with the stable identity
+    log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)); never atanh(a). Unbounded: no tanh term."""
+    z = (u - mean) * torch.exp(-log_std)
+    logp = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    if bounded:
+        logp = logp - (2.0 * (LOG2 - u - F.softplus(-2.0 * u))).sum(-1)
+    return logp - torch.log(action_scale).sum()
+
+
+def critic_targets(critics, actor, next_obs, rewards, terminations, gamma: float, alpha, min_target: bool):
+    """Algorithm 1 line 13, one soft target per critic: y_i = r + gamma (1 - term) (Q_i(s', a') - alpha log pi(a'|s')),
+    a' ~ pi(.|s'), from the current critics (no target network). --min-target bootstraps all from min_i Q_i."""
+    with torch.no_grad():
+        u, logp = actor.sample(next_obs)
+        q_next = critics(next_obs, actor.squash(u))
+        if min_target:
+            q_next = q_next.min(0, keepdim=True).values.expand_as(q_next)
+        return rewards + gamma * (1.0 - terminations) * (q_next - alpha * logp)
+
+
+def soft_values(critics, actor, obs, alpha, num_samples: int) -> torch.Tensor:
+    """Baseline of eq. 5: V(s) = mean over num_samples a' ~ pi(.|s) of mean_i Q_i(s, a') - alpha log pi(a'|s)."""
+    u, logp = actor.sample(obs, num_samples)
+    q = critics(obs.expand(num_samples, *obs.shape), actor.squash(u)).mean(0)
+    return (q - alpha * logp).mean(0)
+
+
+def soft_gae(q_taken, alpha_logp, rewards, values, next_values, terminations, dones, gamma: float, lam: float):
+    """Soft GAE over a rollout of [T, N] tensors (§4.3 and Algorithm 1 line 19).
+
+    q_taken = mean_i Q_i(s_t, a_t), alpha_logp = alpha log pi(a_t|s_t), values = V(s_t), next_values = V(s'_t)
+    where s'_t is the true next observation (the final one on truncation, next_obs after the last step);
+    inside an episode s'_t is s_{t+1}, so next_values[t] must equal values[t + 1] there.
+    It is the advantage of the soft lambda-return G_t = (1-lam)(q_taken - alpha_logp)
+    + lam (r_t - alpha_logp + gamma (1 - term_t) G_{t+1}), with G_{t+1} = V(s'_t) where the episode or the
+    rollout is cut. In TD-residual form, A_t = (1-lam) A^Q_t + lam delta_t + gamma lam (1 - done_t) A_{t+1} with
+    A^Q_t = q_taken - alpha_logp - V(s_t) (eq. 5) and delta_t = r_t - alpha_logp + gamma (1 - term_t) V(s'_t) - V(s_t).
+    lam = 0 gives eq. 5 exactly; lam = 1 the soft Monte-Carlo return minus V(s_t)."""
+    one_step = q_taken - alpha_logp - values
+    deltas = rewards - alpha_logp + gamma * (1.0 - terminations) * next_values - values
+    residuals = (1.0 - lam) * one_step + lam * deltas
+    # the backward recursion runs in NumPy: thousands of tiny torch ops would cost more than the critic pass
+    residuals = residuals.cpu().numpy()
+    decay = (gamma * lam * (1.0 - dones)).cpu().numpy()
+    advantages = np.zeros_like(residuals)
+    running = np.zeros_like(residuals[0])  # the rollout's cut: nothing continues past its last step
+    for t in reversed(range(len(residuals))):
+        running = residuals[t] + decay[t] * running
+        advantages[t] = running
+    return torch.as_tensor(advantages, device=rewards.device)
+
+
+def ppo_policy_loss(newlogp, oldlogp, advantages, clip_coef: float):
+    """Clipped surrogate (Algorithm 1 line 20) on the raw soft advantages: no normalisation (Table 1)."""
+    logratio = newlogp - oldlogp
+    ratio = logratio.exp()
+    loss = torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - logratio).mean()
+        clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean()
+    return loss, approx_kl, clipfrac
+
+
+class ReplayBuffer:
+    """The critic's FIFO replay buffer B of (s, a, r, s', terminated), a = the policy action x (Algorithm 1 line 7)."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
+        self.capacity, self.size, self.pos = capacity, 0, 0
+        self.obs = torch.zeros(capacity, obs_dim, device=device)
+        self.actions = torch.zeros(capacity, act_dim, device=device)
+        self.rewards = torch.zeros(capacity, device=device)
+        self.next_obs = torch.zeros(capacity, obs_dim, device=device)
+        self.terminations = torch.zeros(capacity, device=device)
+
+    def __len__(self):
+        return self.size
+
+    def clear(self):
+        self.size = self.pos = 0
+
+    def add(self, obs, actions, rewards, next_obs, terminations):
+        idx = (self.pos + torch.arange(len(obs), device=obs.device)) % self.capacity
+        for store, value in zip(self.fields(), (obs, actions, rewards, next_obs, terminations)):
+            store[idx] = value
+        self.pos = (self.pos + len(obs)) % self.capacity
+        self.size = min(self.size + len(obs), self.capacity)
+
+    def fields(self):
+        return self.obs, self.actions, self.rewards, self.next_obs, self.terminations
+
+    def get(self, idx):
+        return tuple(store[idx] for store in self.fields())
+
+
+# ---------------------------------------------------------------- acting, collecting, evaluating
+def collect_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, device):
+    """Algorithm 1 lines 3-9. Returns the on-policy batch D as [T, N, ...] tensors, the observation to continue
+    from, and the (return, length) of every episode that ended. With SAME_STEP autoreset each stored
+    transition is a real env step, and s' is the true final observation where an episode ended."""
+    n = envs.num_envs
+    obs_dim, act_dim = next_obs.shape[1], envs.single_action_space.shape[0]
+    D = {
+        "obs": np.zeros((steps_per_env, n, obs_dim), np.float32),
+        "u": np.zeros((steps_per_env, n, act_dim), np.float32),
+        "logp": np.zeros((steps_per_env, n), np.float32),
+        "rewards": np.zeros((steps_per_env, n), np.float32),
+        "next_obs": np.zeros((steps_per_env, n, obs_dim), np.float32),
+        "terminations": np.zeros((steps_per_env, n), np.float32),
+        "dones": np.zeros((steps_per_env, n), np.float32),
+    }
+    episodes = []
+    for t in range(steps_per_env):
+        with torch.inference_mode():
+            u, logp = actor.sample(torch.as_tensor(next_obs, device=device))
+            action = actor.env_action(actor.squash(u)).cpu().numpy()
+        D["obs"][t] = next_obs
+        D["u"][t], D["logp"][t] = u.cpu().numpy(), logp.cpu().numpy()
+        next_obs, reward, terminated, truncated, infos = envs.step(action)
+        D["rewards"][t], D["terminations"][t], D["dones"][t] = reward, terminated, terminated | truncated
+        D["next_obs"][t] = next_obs
+        if "_final_obs" in infos:
+            for i in np.flatnonzero(infos["_final_obs"]):
+                D["next_obs"][t, i] = infos["final_obs"][i]
+                episode = infos["final_info"]["episode"]
+                episodes.append((float(episode["r"][i]), int(episode["l"][i])))
+    batch = {k: torch.as_tensor(v, device=device) for k, v in D.items()}
+    with torch.no_grad():
+        batch["actions"] = actor.squash(batch["u"])
+    return batch, next_obs, episodes
+
+
+EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with training
+
+
+def evaluate(actor, eval_env, episodes: int, seed: int, device) -> list:
+    """Deterministic evaluation, action tanh(mean) rescaled; episode i starts from reset(seed=seed + 10000 + i)."""
+    returns = []
+    for i in range(episodes):
+        obs, _ = eval_env.reset(seed=seed + EVAL_SEED_OFFSET + i)
+        done, total = False, 0.0
+        while not done:
+            with torch.inference_mode():
+                mean, _ = actor(torch.as_tensor(obs, device=device).unsqueeze(0))
+                action = actor.env_action(actor.squash(mean))[0].cpu().numpy()
+            obs, reward, terminated, truncated, _ = eval_env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+def make_eval_env(args: Args, run_name: str) -> gym.Env:
+    if not args.capture_video:
+        return make_env(args.env_id)
+    env = make_env(args.env_id, render_mode="rgb_array")
+    return gym.wrappers.RecordVideo(env, f"videos/{run_name}", episode_trigger=lambda k: k % args.eval_episodes == 0)
+
+
+def load_checkpoint(path: str, device):
+    """Rebuilds the actor (and critics) from a --save-model file; returns them with the training args."""
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except (OSError, RuntimeError) as e:
+        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r}: {e}")
+    saved = Args(**ckpt["args"])
+    env = make_env(saved.env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    actor = Actor(obs_dim, env.action_space, saved.hidden_size, saved.layer_norm, saved.bounded_actions).to(device)
+    critics = Critics(obs_dim, act_dim, saved.num_critics, saved.hidden_size, saved.layer_norm).to(device)
+    actor.load_state_dict(ckpt["actor"])
+    critics.load_state_dict(ckpt["critics"])
+    env.close()
+    return actor, critics, saved, ckpt
+
+
+# ---------------------------------------------------------------- training
+def main(argv=None):
+    args = tyro.cli(Args, args=argv)
+    check_args(args)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if args.eval_checkpoint:
+        actor, _, saved, _ = load_checkpoint(args.eval_checkpoint, device)
+        eval_env = make_env(saved.env_id)
+        returns = evaluate(actor, eval_env, args.eval_episodes, args.seed, device)
+        print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
+        return SimpleNamespace(eval_returns=returns)
+    return train(args, device)
+
+
+def train(args: Args, device):
+    run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+
+    envs = make_vector_env(args.env_id, args.num_envs)
+    eval_env = make_eval_env(args, run_name)
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    actor = Actor(obs_dim, envs.single_action_space, args.hidden_size, args.layer_norm, args.bounded_actions).to(device)
+    critics = Critics(obs_dim, act_dim, args.num_critics, args.hidden_size, args.layer_norm).to(device)
+    fused = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    actor_optimizer = optim.Adam(actor.parameters(), lr=args.learning_rate, betas=(0.9, 0.999), **fused)
+    critic_optimizer = optim.Adam(critics.parameters(), lr=args.learning_rate, betas=(0.9, 0.999), **fused)
+
+    # temperature (§4.4: automatic tuning as SAC); --alpha fixes it, --no-entropy sets it to 0
+    autotune = args.entropy and args.alpha is None
+    log_alpha = torch.tensor(math.log(args.alpha) if args.alpha else 0.0, device=device, requires_grad=autotune)
+    alpha_optimizer = optim.Adam([log_alpha], lr=args.learning_rate) if autotune else None
+    target_entropy = -args.target_entropy_scale * act_dim
+
+    def current_alpha() -> torch.Tensor:
+        return log_alpha.detach().exp() if args.entropy and args.alpha != 0 else torch.zeros((), device=device)
+
+    buffer = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
+
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    steps_per_env = args.num_steps // args.num_envs
+    num_iterations = args.total_timesteps // args.num_steps
+    global_step, next_eval, eval_returns, eval_history = 0, args.eval_every, [], []
+    next_obs, _ = envs.reset(seed=args.seed)
+    start_time = time.time()
+    bar = tqdm(total=num_iterations * args.num_steps, disable=not args.progress_bar, unit="step")
+    last_return = float("nan")
+
+    for iteration in range(1, num_iterations + 1):
+        # ---- rollout (Algorithm 1 lines 2-9): D is this rollout, B keeps the last buffer_size transitions
+        t_rollout = time.time()
+        D, next_obs, episodes = collect_rollout(envs, actor, next_obs, steps_per_env, device)
+        global_step += args.num_steps
+        for k, (ep_return, ep_length) in enumerate(episodes):
+            writer.add_scalar("charts/episodic_return", ep_return, global_step - len(episodes) + k + 1)
+            writer.add_scalar("charts/episodic_length", ep_length, global_step - len(episodes) + k + 1)
+            last_return = ep_return
+        flat = {k: v.reshape(args.num_steps, *v.shape[2:]) for k, v in D.items()}
+        if not args.off_policy_critic:
+            buffer.clear()
+        buffer.add(flat["obs"], flat["actions"], flat["rewards"], flat["next_obs"], flat["terminations"])
+        t_rollout = time.time() - t_rollout
+
+        timings = dict(critic=0.0, advantage=0.0, actor=0.0)
+        critic_steps = 0
+        for epoch in range(args.update_epochs):
+            # ---- critic pass over B (Algorithm 1 lines 11-15)
+            t0 = time.time()
+            alpha = current_alpha()
+            perm = torch.randperm(len(buffer), device=device)
+            for start in range(0, len(buffer) - args.minibatch_size + 1, args.minibatch_size):
+                obs_b, act_b, rew_b, next_obs_b, term_b = buffer.get(perm[start : start + args.minibatch_size])
+                targets = critic_targets(critics, actor, next_obs_b, rew_b, term_b, args.gamma, alpha, args.min_target)
+                q_values = critics(obs_b, act_b)
+                qf_loss = F.mse_loss(q_values, targets, reduction="none").mean(1).sum()
+                critic_optimizer.zero_grad(set_to_none=True)
+                qf_loss.backward()
+                critic_optimizer.step()
+                critic_steps += 1
+            timings["critic"] += time.time() - t0
+
+            # ---- soft advantages on D with the updated critics (eq. 5, soft GAE)
+            t0 = time.time()
+            with torch.no_grad():
+                values = soft_values(critics, actor, D["obs"], alpha, args.num_action_samples)
+                # V(s'_t) is V(s_{t+1}) inside an episode; evaluate it only where s'_t differs from s_{t+1}
+                cut = D["dones"].bool() & ~D["terminations"].bool()
+                cut[-1] = True
+                next_values = torch.cat([values[1:], torch.zeros_like(values[:1])])
+                next_values[cut] = soft_values(critics, actor, D["next_obs"][cut], alpha, args.num_action_samples)
+                mean, log_std = actor(D["obs"])
+                alpha_logp = alpha * actor.log_prob(mean, log_std, D["u"])
+                q_taken = critics(D["obs"], D["actions"]).mean(0)
+                advantages = soft_gae(q_taken, alpha_logp, D["rewards"], values, next_values,
+                                      D["terminations"], D["dones"], args.gamma, args.gae_lambda).reshape(-1)
+            timings["advantage"] += time.time() - t0
+
+            # ---- actor pass over D (Algorithm 1 lines 16-21), one temperature step per minibatch
+            t0 = time.time()
+            perm = torch.randperm(args.num_steps, device=device)
+            for start in range(0, args.num_steps, args.minibatch_size):
+                idx = perm[start : start + args.minibatch_size]
+                mean, log_std = actor(flat["obs"][idx])
+                newlogp = actor.log_prob(mean, log_std, flat["u"][idx])
+                pg_loss, approx_kl, clipfrac = ppo_policy_loss(newlogp, flat["logp"][idx], advantages[idx], args.clip_coef)
+                actor_optimizer.zero_grad(set_to_none=True)
+                pg_loss.backward()
+                nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+                actor_optimizer.step()
+                with torch.no_grad():
+                    u_fresh = mean + log_std.exp() * torch.randn_like(mean)
+                    entropy = -actor.log_prob(mean, log_std, u_fresh).mean()
+                if autotune:
+                    alpha_loss = log_alpha * (entropy - target_entropy)
+                    alpha_optimizer.zero_grad(set_to_none=True)
+                    alpha_loss.backward()
+                    alpha_optimizer.step()
+                    with torch.no_grad():
+                        log_alpha.clamp_(min=math.log(args.alpha_min))
+            timings["actor"] += time.time() - t0
+
+        # ---- logging (CleanRL keys), once per update so the hot loops never call .item()
+        writer.add_scalar("charts/learning_rate", args.learning_rate, global_step)
+        writer.add_scalar("charts/buffer_size", len(buffer), global_step)
+        writer.add_scalar("losses/qf_loss", qf_loss.item() / args.num_critics, global_step)
+        writer.add_scalar("losses/qf_values", q_values.mean().item(), global_step)
+        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+        writer.add_scalar("losses/clipfrac", clipfrac.item(), global_step)
+        writer.add_scalar("losses/entropy", entropy.item(), global_step)
+        writer.add_scalar("losses/alpha", current_alpha().item(), global_step)
+        writer.add_scalar("losses/advantage_mean", advantages.mean().item(), global_step)
+        writer.add_scalar("losses/advantage_std", advantages.std().item(), global_step)
+        if autotune:
+            writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
+        writer.add_scalar("time/rollout_s", t_rollout, global_step)
+        for phase, seconds in timings.items():
+            writer.add_scalar(f"time/{phase}_s", seconds, global_step)
+        writer.add_scalar("time/critic_step_ms", 1000 * timings["critic"] / max(critic_steps, 1), global_step)
+        sps = int(global_step / (time.time() - start_time))
+        writer.add_scalar("charts/SPS", sps, global_step)
+
+        # ---- deterministic evaluation on a separate env
+        if global_step >= next_eval or iteration == num_iterations:
+            eval_returns = evaluate(actor, eval_env, args.eval_episodes, args.seed, device)
+            writer.add_scalar("eval/episodic_return", np.mean(eval_returns), global_step)
+            writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
+            eval_history.append((global_step, float(np.mean(eval_returns))))
+            while next_eval <= global_step:
+                next_eval += args.eval_every
+        bar.update(args.num_steps)
+        bar.set_postfix(SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}")
+    bar.close()
+
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        torch.save({"args": asdict(args), "actor": actor.state_dict(), "critics": critics.state_dict(),
+                    "log_alpha": log_alpha.detach(), "global_step": global_step,
+                    "eval_return": float(np.mean(eval_returns))}, model_path)
+        print(f"model saved to {model_path}")
+    envs.close()
+    eval_env.close()
+    writer.close()
+    return SimpleNamespace(run_dir=f"runs/{run_name}", actor=actor, critics=critics, buffer=buffer,
+                           log_alpha=log_alpha, eval_returns=eval_returns, eval_history=eval_history,
+                           global_step=global_step)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,319 @@
+"""Tests of ppo_plus_continuous.py: the math (log-prob, targets, soft GAE), the data path (no reset
+transitions, truncation bootstraps), every ablation flag, runs on MuJoCo and DM-Control, learning,
+determinism, bad input and save/load. Numbers in comments say why a threshold is where it is."""
+import math
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
+
+import ppo_plus_continuous as ppo
+from conftest import ROOT, read_scalars
+
+TINY = ["--num-steps", "200", "--minibatch-size", "50", "--buffer-size", "400", "--total-timesteps", "400",
+        "--update-epochs", "2", "--eval-episodes", "1", "--eval-every", "200", "--num-action-samples", "2",
+        "--hidden-size", "64", "--no-progress-bar", "--no-cuda"]
+LOSS_KEYS = {"losses/qf_loss", "losses/qf_values", "losses/policy_loss", "losses/approx_kl", "losses/clipfrac",
+             "losses/alpha", "losses/entropy", "charts/SPS", "eval/episodic_return", "time/critic_step_ms"}
+
+
+def run(*flags):
+    return ppo.main([*TINY, *flags])
+
+
+def box(low, high):
+    return gym.spaces.Box(np.array(low, np.float32), np.array(high, np.float32))
+
+
+def tiny_nets(obs_dim=3, act_dim=2, num_critics=2, seed=0, **kw):
+    torch.manual_seed(seed)
+    actor = ppo.Actor(obs_dim, box([-1] * act_dim, [1] * act_dim), 16, layer_norm=True, bounded=True, **kw)
+    critics = ppo.Critics(obs_dim, act_dim, num_critics, 16, layer_norm=True)
+    return actor, critics
+
+
+# ---------------------------------------------------------------- 1. log-prob
+def test_log_prob_is_finite_for_every_stored_u_and_matches_float64():
+    # stored samples sit near their mean (|z| <= 1.5 here) while the mean itself may sit deep in saturation
+    u = torch.linspace(-50, 50, 20001).unsqueeze(-1)
+    mean, log_std = u + 1.2 * torch.sin(3 * u), torch.full_like(u, -0.2)
+    logp = ppo.policy_log_prob(mean, log_std, u, torch.ones(1), bounded=True)
+    assert torch.isfinite(logp).all()
+
+    naive32 = (Normal(mean, log_std.exp()).log_prob(u) - torch.log(1 - torch.tanh(u) ** 2)).sum(-1)
+    assert not torch.isfinite(naive32).all()  # the trap: log(1 - tanh^2) is log(0) in float32 from |u| ~ 9
+    # float64 reference through log(1 - tanh(u)^2) = -2 log cosh(u), accurate and finite on all of [-50, 50]
+    u64 = u.double()
+    reference = (Normal(mean.double(), log_std.double().exp()).log_prob(u64) + 2 * torch.log(torch.cosh(u64))).sum(-1)
+    assert torch.isfinite(reference).all()
+    assert (logp.double() - reference).abs().max() < 1e-4
+
+
+def test_log_prob_equals_torch_tanh_transformed_normal_with_rescaling():
+    torch.manual_seed(0)
+    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 1.0])
+    scale, bias = (high - low) / 2, (high + low) / 2
+    mean, log_std = torch.randn(500, 2), torch.rand(500, 2) - 1.0
+    u = (torch.rand(500, 2) * 10 - 5) * 0.999  # |u| < 5
+    ours = ppo.policy_log_prob(mean, log_std, u, scale, bounded=True)
+    dist = TransformedDistribution(Normal(mean.double(), log_std.double().exp()),
+                                   [TanhTransform(), AffineTransform(bias.double(), scale.double())])
+    reference = dist.log_prob(bias + scale * torch.tanh(u.double())).sum(-1)
+    assert torch.allclose(ours.double(), reference, atol=1e-3)  # atanh(a) in the reference loses digits near |u|=5
+    inner = torch.rand(500, 2) * 4 - 2  # |u| < 2, where the reference's atanh is exact to float64
+    ours = ppo.policy_log_prob(mean, log_std, inner, scale, bounded=True)
+    reference = dist.log_prob(bias + scale * torch.tanh(inner.double())).sum(-1)
+    assert torch.allclose(ours.double(), reference, atol=1e-5)
+
+
+# ---------------------------------------------------------------- 2. no bogus transitions
+class Recorder(gym.Wrapper):
+    """Logs every real env step as (obs, action, reward, next_obs, terminated, truncated)."""
+
+    steps = []
+
+    def reset(self, **kw):
+        self.last_obs, info = self.env.reset(**kw)
+        return self.last_obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        Recorder.steps.append((self.last_obs.copy(), np.array(action), reward, obs.copy(), terminated, truncated))
+        self.last_obs = obs
+        return obs, reward, terminated, truncated, info
+
+
+def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_observation(monkeypatch):
+    real_make, real_make_env = gym.make, ppo.make_env
+    # a short time limit so that both truncations and (random-policy) terminations happen often
+    monkeypatch.setattr(gym, "make", lambda env_id, **kw: real_make(env_id, max_episode_steps=6, **kw))
+    monkeypatch.setattr(ppo, "make_env", lambda env_id, render_mode=None: Recorder(real_make_env(env_id)))
+    Recorder.steps = []
+    envs = ppo.make_vector_env("InvertedPendulum-v5", 2)
+    torch.manual_seed(0)
+    actor = ppo.Actor(4, envs.single_action_space, 16, layer_norm=True, bounded=True)
+    buffer = ppo.ReplayBuffer(10_000, 4, 1, "cpu")
+    next_obs, _ = envs.reset(seed=0)
+    for _ in range(3):
+        D, next_obs, episodes = ppo.collect_rollout(envs, actor, next_obs, 100, "cpu")
+        flat = {k: v.reshape(200, *v.shape[2:]) for k, v in D.items()}
+        buffer.add(flat["obs"], flat["actions"], flat["rewards"], flat["next_obs"], flat["terminations"])
+
+    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in Recorder.steps}
+    assert len(Recorder.steps) == len(buffer) == 600  # the vector env took no step that was not stored
+    truncations = terminations = 0
+    for obs, act, rew, nxt, term in zip(*(field[: len(buffer)] for field in buffer.fields())):
+        key = (obs.numpy().tobytes(), nxt.numpy().tobytes())
+        assert key in recorded, "a stored transition is not a real env step (reset observation as s')"
+        action, reward, terminated, truncated = recorded[key]
+        assert np.allclose(actor.env_action(act).numpy(), action)
+        assert rew.item() == pytest.approx(reward) and term.item() == float(terminated)
+        truncations += truncated and not terminated
+        terminations += terminated
+    assert truncations >= 20 and terminations >= 20, (truncations, terminations)
+    assert len(episodes) > 0 and all(length <= 6 for _, length in episodes)
+
+
+# ---------------------------------------------------------------- 3. soft GAE and eq. 5
+def reference_soft_advantages(q, alpha_logp, r, v, v_next, term, trunc, gamma, lam):
+    """Per-env loop over the soft lambda-return G_t, written in return form."""
+    T, N = r.shape
+    adv = np.zeros((T, N))
+    for n in range(N):
+        G_next = None
+        for t in reversed(range(T)):
+            cut = term[t, n] or trunc[t, n] or t == T - 1
+            tail = v_next[t, n] if cut else G_next
+            G = (1 - lam) * (q[t, n] - alpha_logp[t, n]) + lam * (r[t, n] - alpha_logp[t, n]
+                                                                  + gamma * (1 - term[t, n]) * tail)
+            adv[t, n] = G - v[t, n]
+            G_next = G
+    return adv
+
+
+def test_soft_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_cut():
+    rng = np.random.default_rng(0)
+    T, N, gamma = 12, 2, 0.99
+    q, alp, r, v, vn = (rng.normal(size=(T, N)) for _ in range(5))
+    term, trunc = np.zeros((T, N)), np.zeros((T, N))
+    term[3, 0], trunc[7, 0], trunc[2, 1], term[9, 1] = 1, 1, 1, 1
+    cut = (term + trunc) > 0
+    cut[-1] = True
+    vn = np.where(cut, vn, np.roll(v, -1, axis=0))  # inside an episode s'_t is s_{t+1}
+    as_t = lambda x: torch.tensor(x, dtype=torch.float64)
+    for lam in (0.0, 0.5, 0.95, 1.0):
+        ours = ppo.soft_gae(as_t(q), as_t(alp), as_t(r), as_t(v), as_t(vn), as_t(term),
+                            as_t(np.maximum(term, trunc)), gamma, lam)
+        ref = reference_soft_advantages(q, alp, r, v, vn, term, trunc, gamma, lam)
+        np.testing.assert_allclose(ours.numpy(), ref, rtol=1e-12, atol=1e-12)
+    # the last step of env 1 continues nothing: at lam = 1 its advantage is the one-step soft TD error
+    ours = ppo.soft_gae(as_t(q), as_t(alp), as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, 1.0)
+    assert ours[-1, 1].item() == pytest.approx(r[-1, 1] - alp[-1, 1] + gamma * vn[-1, 1] - v[-1, 1])
+
+
+def test_lambda_zero_is_eq5_on_fixed_critics():
+    actor, critics = tiny_nets()
+    obs, alpha = torch.randn(6, 1, 3), torch.tensor(0.3)
+    with torch.no_grad():
+        u, _ = actor.sample(obs)
+        mean, log_std = actor(obs)
+        logp = actor.log_prob(mean, log_std, u)
+        q_taken = critics(obs, actor.squash(u)).mean(0)
+        torch.manual_seed(1)
+        values = ppo.soft_values(critics, actor, obs, alpha, 10)
+        noise = torch.rand(6, 1)
+        adv = ppo.soft_gae(q_taken, alpha * logp, noise, values, noise, torch.zeros(6, 1),
+                           torch.zeros(6, 1), 0.99, 0.0)
+        # eq. 5 written out: mean_i Q_i(s,a) - alpha log pi(a|s) - E_a'[mean_i Q_i(s,a') - alpha log pi(a'|s)]
+        torch.manual_seed(1)
+        u2, logp2 = actor.sample(obs, 10)
+        baseline = torch.stack([critics(obs, actor.squash(u2[k])).mean(0) - alpha * logp2[k] for k in range(10)]).mean(0)
+        eq5 = q_taken - alpha * logp - baseline
+    torch.testing.assert_close(adv, eq5)
+
+
+def test_critic_targets_are_per_critic_soft_targets_and_min_target_takes_the_min():
+    actor, critics = tiny_nets()
+    next_obs, rewards, terms = torch.randn(8, 3), torch.randn(8), torch.tensor([0., 1.] * 4)
+    alpha = torch.tensor(0.2)
+    torch.manual_seed(5)
+    independent = ppo.critic_targets(critics, actor, next_obs, rewards, terms, 0.9, alpha, min_target=False)
+    torch.manual_seed(5)
+    minimum = ppo.critic_targets(critics, actor, next_obs, rewards, terms, 0.9, alpha, min_target=True)
+    torch.manual_seed(5)
+    with torch.no_grad():
+        u, logp = actor.sample(next_obs)
+        q = critics(next_obs, actor.squash(u))
+    expected = rewards + 0.9 * (1 - terms) * (q - alpha * logp)
+    torch.testing.assert_close(independent, expected)
+    torch.testing.assert_close(minimum, rewards + 0.9 * (1 - terms) * (q.min(0).values - alpha * logp).expand(2, 8))
+    assert not torch.allclose(independent[0], independent[1])  # two critics, two targets
+    assert torch.equal(independent[:, 1::2], rewards[1::2].expand(2, 4))  # terminations do not bootstrap
+
+
+def test_replay_buffer_is_fifo():
+    buffer = ppo.ReplayBuffer(5, 1, 1, "cpu")
+    for start in (0, 3, 6):
+        x = torch.arange(start, start + 3, dtype=torch.float32)
+        buffer.add(x[:, None], x[:, None], x, x[:, None], x)
+    assert len(buffer) == 5
+    assert sorted(buffer.rewards.tolist()) == [4.0, 5.0, 6.0, 7.0, 8.0]  # the oldest four were overwritten
+
+
+# ---------------------------------------------------------------- 4-5. every ablation, on MuJoCo and DM-Control
+ABLATIONS = {
+    "default": [],
+    "unbounded": ["--no-bounded-actions"],
+    "on-policy-critic": ["--no-off-policy-critic"],
+    "min-target": ["--min-target"],
+    "no-layer-norm": ["--no-layer-norm"],
+    "small-buffer": ["--buffer-size", "200"],
+    "no-gae": ["--gae-lambda", "0"],
+    "single-critic": ["--num-critics", "1"],
+    "no-entropy": ["--no-entropy"],
+}
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "dm_control/dog-stand-v0"])
+@pytest.mark.parametrize("name", ABLATIONS)
+def test_every_ablation_runs_and_logs(in_tmp, env_id, name):
+    out = run("--env-id", env_id, "--total-timesteps", "600", *ABLATIONS[name])
+    scalars = read_scalars(out.run_dir)
+    assert LOSS_KEYS <= set(scalars)
+    assert [s for s, _ in scalars["losses/qf_loss"]] == [200, 400, 600]
+    assert all(math.isfinite(v) for tag in LOSS_KEYS for _, v in scalars[tag])
+    alphas = [v for _, v in scalars["losses/alpha"]]
+    # the flag changes what it names
+    ln_layers = [m for m in [*out.actor.modules(), *out.critics.modules()] if isinstance(m, ppo.BatchedLayerNorm)]
+    assert len(ln_layers) == (0 if name == "no-layer-norm" else 4)
+    assert out.actor.bounded == (name != "unbounded")
+    assert out.critics.net[0].weight.shape[0] == (1 if name == "single-critic" else 2)
+    assert len(out.buffer) == {"on-policy-critic": 200, "small-buffer": 200}.get(name, 400)
+    if name == "no-entropy":
+        assert alphas == [0.0, 0.0, 0.0]
+    else:
+        assert alphas[0] != 1.0 and len(set(alphas)) == 3  # tuned once per actor minibatch, from 1.0
+    if env_id == "Hopper-v5":
+        assert "charts/episodic_return" in scalars  # random Hopper falls within a few dozen steps
+
+
+def test_on_policy_critic_buffer_is_exactly_the_last_rollout(in_tmp):
+    out = run("--no-off-policy-critic", "--total-timesteps", "600", "--buffer-size", "1000")
+    assert len(out.buffer) == 200
+    out = run("--total-timesteps", "600", "--buffer-size", "1000")
+    assert len(out.buffer) == 600
+
+
+def test_unbounded_actor_is_a_plain_gaussian_clipped_only_into_the_env():
+    space = box([-2, -2], [2, 2])
+    actor = ppo.Actor(3, space, 16, layer_norm=True, bounded=False)
+    mean, log_std, u = torch.zeros(4, 2), torch.zeros(4, 2), torch.tensor([[3.0, -0.5]] * 4)
+    expected = Normal(mean, log_std.exp()).log_prob(u).sum(-1) - 2 * math.log(2.0)
+    torch.testing.assert_close(actor.log_prob(mean, log_std, u), expected)
+    assert torch.equal(actor.squash(u), u)
+    assert actor.env_action(u)[0].tolist() == [2.0, -1.0]  # 2*3 clipped to the bound, 2*(-0.5) kept
+
+
+def test_fixed_alpha_stays_fixed(in_tmp):
+    out = run("--alpha", "0.2")
+    assert [round(v, 6) for _, v in read_scalars(out.run_dir)["losses/alpha"]] == [0.2, 0.2]
+
+
+# ---------------------------------------------------------------- 6. learning
+def test_learns_inverted_pendulum(in_tmp):
+    """Seeded short run: the deterministic policy must balance for 500+ steps (random policy: ~5 steps;
+    the run with a sign-flipped surrogate stays far below, checked once by hand, see README)."""
+    out = ppo.main(["--env-id", "InvertedPendulum-v5", "--num-steps", "1000", "--minibatch-size", "100",
+                    "--buffer-size", "10000", "--total-timesteps", "12000", "--eval-every", "2000",
+                    "--eval-episodes", "5", "--no-progress-bar", "--no-cuda"])
+    assert max(ret for _, ret in out.eval_history) >= 500
+
+
+# ---------------------------------------------------------------- 7. determinism
+def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
+    runs = []
+    for k in range(2):
+        (tmp_path / str(k)).mkdir()
+        monkeypatch.chdir(tmp_path / str(k))
+        runs.append(read_scalars(tmp_path / str(k) / run("--seed", "3", "--total-timesteps", "600").run_dir))
+    timing = lambda tag: tag == "charts/SPS" or tag.startswith("time/")
+    a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
+    assert a.keys() == b.keys() and len(a) > 10
+    assert a == b
+
+
+# ---------------------------------------------------------------- 8. bad input
+@pytest.mark.parametrize("flags, message", [
+    (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
+    (["--env-id", "CartPole-v1"], "Discrete action space"),
+    (["--buffer-size", "0"], "--buffer-size 0 must hold at least one rollout"),
+    (["--num-steps", "5001"], "not divisible into minibatches"),
+    (["--min-target", "--num-critics", "1"], "--min-target needs"),
+])
+def test_bad_input_gives_one_clear_error_line(flags, message):
+    proc = subprocess.run([sys.executable, str(ROOT / "ppo_plus_continuous.py"), *flags, "--total-timesteps", "10000"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and message in errors[0], proc.stderr
+
+
+# ---------------------------------------------------------------- 9. save, reload, evaluate
+def test_saved_model_reproduces_the_deterministic_eval_return(in_tmp):
+    out = run("--save-model", "--eval-episodes", "3", "--seed", "7")
+    path = f"{out.run_dir}/ppo_plus_continuous.cleanrl_model"
+    reloaded = ppo.main(["--eval-checkpoint", path, "--eval-episodes", "3", "--seed", "7", "--no-cuda"])
+    assert reloaded.eval_returns == out.eval_returns
+    assert torch.load(path, weights_only=False)["eval_return"] == pytest.approx(np.mean(out.eval_returns))
+
+
+# ---------------------------------------------------------------- video and wandb
+def test_capture_video_writes_mp4(in_tmp):
+    run("--capture-video")
+    videos = list((in_tmp / "videos").rglob("*.mp4"))
+    assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)  # one per evaluation
