@@ -357,7 +357,7 @@ class ReplayBuffer:
 # ---------------------------------------------------------------- acting, collecting, evaluating
 def collect_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, device):
     """Algorithm 1 lines 3-9. Returns the on-policy batch D as [T, N, ...] tensors, the observation to continue
-    from, and the (return, length) of every episode that ended. With SAME_STEP autoreset each stored
+    from, and (return, length, env steps into the rollout) of every episode that ended. With SAME_STEP autoreset each stored
     transition is a real env step, and s' is the true final observation where an episode ended."""
     n = envs.num_envs
     obs_dim, act_dim = next_obs.shape[1], envs.single_action_space.shape[0]
@@ -384,7 +384,7 @@ def collect_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, devic
             for i in np.flatnonzero(infos["_final_obs"]):
                 D["next_obs"][t, i] = infos["final_obs"][i]
                 episode = infos["final_info"]["episode"]
-                episodes.append((float(episode["r"][i]), int(episode["l"][i])))
+                episodes.append((float(episode["r"][i]), int(episode["l"][i]), (t + 1) * n))
     batch = {k: torch.as_tensor(v, device=device) for k, v in D.items()}
     with torch.no_grad():
         batch["actions"] = actor.squash(batch["u"])
@@ -496,11 +496,11 @@ def train(args: Args, device):
         # ---- rollout (Algorithm 1 lines 2-9): D is this rollout, B keeps the last buffer_size transitions
         t_rollout = time.time()
         D, next_obs, episodes = collect_rollout(envs, actor, next_obs, steps_per_env, device)
-        global_step += args.num_steps
-        for k, (ep_return, ep_length) in enumerate(episodes):
-            writer.add_scalar("charts/episodic_return", ep_return, global_step - len(episodes) + k + 1)
-            writer.add_scalar("charts/episodic_length", ep_length, global_step - len(episodes) + k + 1)
+        for ep_return, ep_length, steps_in in episodes:
+            writer.add_scalar("charts/episodic_return", ep_return, global_step + steps_in)
+            writer.add_scalar("charts/episodic_length", ep_length, global_step + steps_in)
             last_return = ep_return
+        global_step += args.num_steps
         flat = {k: v.reshape(args.num_steps, *v.shape[2:]) for k, v in D.items()}
         if not args.off_policy_critic:
             buffer.clear()
@@ -607,6 +607,8 @@ def train(args: Args, device):
     envs.close()
     eval_env.close()
     writer.close()
+    if args.track:
+        wandb.finish()
     return SimpleNamespace(run_dir=f"runs/{run_name}", actor=actor, critics=critics, buffer=buffer,
                            log_alpha=log_alpha, eval_returns=eval_returns, eval_history=eval_history,
                            global_step=global_step)

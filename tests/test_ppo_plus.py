@@ -115,7 +115,7 @@ def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_obser
         truncations += truncated and not terminated
         terminations += terminated
     assert truncations >= 20 and terminations >= 20, (truncations, terminations)
-    assert len(episodes) > 0 and all(length <= 6 for _, length in episodes)
+    assert len(episodes) > 0 and all(length <= 6 for _, length, _ in episodes)
 
 
 # ---------------------------------------------------------------- 3. soft GAE and eq. 5
@@ -215,6 +215,7 @@ ABLATIONS = {
     "no-gae": ["--gae-lambda", "0"],
     "single-critic": ["--num-critics", "1"],
     "no-entropy": ["--no-entropy"],
+    "two-envs": ["--num-envs", "2"],
 }
 
 
@@ -238,7 +239,8 @@ def test_every_ablation_runs_and_logs(in_tmp, env_id, name):
     else:
         assert alphas[0] != 1.0 and len(set(alphas)) == 3  # tuned once per actor minibatch, from 1.0
     if env_id == "Hopper-v5":
-        assert "charts/episodic_return" in scalars  # random Hopper falls within a few dozen steps
+        steps = [step for step, _ in scalars["charts/episodic_return"]]  # random Hopper falls within dozens of steps
+        assert len(steps) > 5 and steps == sorted(steps) and 0 < steps[0] and steps[-1] <= 600
 
 
 def test_on_policy_critic_buffer_is_exactly_the_last_rollout(in_tmp):
@@ -317,3 +319,10 @@ def test_capture_video_writes_mp4(in_tmp):
     run("--capture-video")
     videos = list((in_tmp / "videos").rglob("*.mp4"))
     assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)  # one per evaluation
+
+
+def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
+    run("--track")
+    (wandb_run,) = (in_tmp / "wandb").glob("offline-run-*")
+    (log,) = wandb_run.glob("*.wandb")
+    assert b"eval/episodic_return" in log.read_bytes()
