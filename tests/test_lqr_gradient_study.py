@@ -154,6 +154,7 @@ def test_layernorm_present_only_where_configured():
     expected = [c != "no-layernorm" for c in args.configs for _ in range(args.num_critics)]
     assert critic.layernorm.tolist() == expected
     assert windows.tolist() == [lqr.buffer_window(c, args) for c in args.configs]
+    assert min_target.tolist() == [c == "min-target" for c in args.configs]
     x = torch.randn(len(expected), 7, 2, generator=torch.Generator().manual_seed(1))
     u = torch.randn(len(expected), 7, 1, generator=torch.Generator().manual_seed(2))
     before = critic(x, u)
@@ -168,7 +169,8 @@ def run_cli(tmp_path, name, *flags):
     out = tmp_path / name
     cmd = [sys.executable, SCRIPT, "--dims", "2", "3", "--num-runs", "2", "--interactions-per-iter", "500",
            "--eval-every", "1000", "--total-interactions", "2000", "--td-updates-per-iter", "20",
-           "--buffer-size", "1500", "--batch-size", "32", "--hidden-size", "16", "--results-dir", str(out), *flags]
+           "--buffer-size", "1500", "--batch-size", "32", "--hidden-size", "16", "--threads", "1",
+           "--results-dir", str(out), *flags]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     return proc, out
 

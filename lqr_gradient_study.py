@@ -1,0 +1,552 @@
+# Revisiting Proximal Policy Optimization, §4.2 "Off-policy critic learning", Appendix E and Figure 3:
+# how well does the policy gradient implied by a learned Q-critic match the TRUE policy gradient?
+#
+# On a discrete-time LQR with a linear Gaussian actor everything is available in closed form
+# (P, V^π, Q^π, the discounted state second moment Σ_γ and ∇_K J), so the truth is computed exactly,
+# never estimated. Four critic configurations (Appendix E) are trained by TD on ONE shared policy
+# trajectory per run, as one batched ensemble, and every `eval_every` interactions the gradient implied
+# by each critic is compared to the analytic one (cosine similarity and relative error).
+import csv
+import dataclasses
+import math
+import os
+import time
+from dataclasses import dataclass
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.linalg  # noqa: E402
+import torch  # noqa: E402
+import tyro  # noqa: E402
+
+# Appendix E: the default plus one variation at a time.
+CONFIGS = ("off-policy", "on-policy", "min-target", "no-layernorm")
+ESTIMATORS = ("pathwise", "score")
+CSV_NAME = "lqr_gradient_study.csv"
+FIGURE_NAME = "figure3_lqr_cosine.png"
+CSV_COLUMNS = (
+    "dimension",
+    "configuration",
+    "run",
+    "interactions",
+    "critic",
+    "estimator",
+    "cosine",
+    "relative_error",
+)
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (systems, trajectories, critic initialisation, minibatches)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.use_deterministic_algorithms(True)`"""
+    threads: int = 2
+    """torch.set_num_threads (the reference machine has 2 cores)"""
+    results_dir: str = "results/lqr_gradient_study"
+    """folder that receives the CSV and the Figure 3 style PNG"""
+    quick: bool = False
+    """smoke-test scale, finishes in minutes on 2 cores: overrides num_runs=2, total_interactions=40000, td_updates_per_iter=500, hidden_size=64"""
+    dims: tuple[int, ...] = (2, 8, 16)
+    """LQR state dimensions, one figure panel each (action dimension is max(1, n // 2))"""
+    configs: tuple[str, ...] = CONFIGS
+    """critic configurations of Appendix E: off-policy, on-policy, min-target, no-layernorm"""
+    num_runs: int = 10
+    """independent runs per dimension (a fresh random system, trajectory and critics each)"""
+    num_critics: int = 2
+    """critics per configuration (PPO+ uses two)"""
+    interactions_per_iter: int = 5000
+    """on-policy environment interactions collected per iteration (Appendix E: 5,000)"""
+    td_updates_per_iter: int = 5000
+    """TD updates of every critic per iteration (Appendix E: 5,000)"""
+    eval_every: int = 20000
+    """interactions between two gradient evaluations (Appendix E: 20,000)"""
+    total_interactions: int = 100000
+    """interactions per run (the paper does not state it; 100,000 gives 5 evaluation points)"""
+    buffer_size: int = 50000
+    """replay-buffer capacity of the off-policy configurations (PPO+ Table 2: 5e4)"""
+    batch_size: int = 250
+    """TD minibatch size (PPO+ Table 2: 250)"""
+    learning_rate: float = 3e-4
+    """Adam learning rate of the critics (PPO+ Table 2)"""
+    gamma: float = 0.99
+    """discount factor (PPO+ Table 2)"""
+    hidden_size: int = 256
+    """units of each of the two hidden layers of a critic (PPO+ Table 2: 256)"""
+    sigma: float = 0.3
+    """fixed exploration std of the linear Gaussian actor u = Kx + σε"""
+    gain_step: float = 0.02
+    """damped Gauss-Newton step of the shared gain per iteration: K <- K - step (R + γBᵀPB)⁻¹ ∇_K J Σ_γ⁻¹ / 2"""
+    reward_scale: float = 0.01
+    """rewards fed to TD are -reward_scale * cost (cosine is scale free; relative error compares to the scaled truth)"""
+    open_loop_radius: float = 0.9
+    """spectral radius of the random A (< 1, so the initial gain K = 0 is stabilising)"""
+    process_noise: float = 0.01
+    """process noise W = process_noise * I"""
+    score_samples: int = 4
+    """actions drawn per state by the score-function estimator (>= 2, leave-one-out baseline)"""
+    eval_chunk: int = 1000
+    """states per chunk when evaluating the critics' gradients (bounds memory)"""
+
+
+QUICK_OVERRIDES = dict(num_runs=2, total_interactions=40000, td_updates_per_iter=500, hidden_size=64)
+
+
+def finalize_args(args: Args) -> Args:
+    """Apply `--quick` and reject bad input with one clear line (SystemExit, non-zero exit)."""
+    if args.quick:
+        args = dataclasses.replace(args, **QUICK_OVERRIDES)
+    unknown = [c for c in args.configs if c not in CONFIGS]
+    if unknown or not args.configs:
+        raise SystemExit(f"error: unknown configuration(s) {unknown or '(none given)'}; choose from {', '.join(CONFIGS)}")
+    if len(set(args.configs)) != len(args.configs):
+        raise SystemExit("error: --configs lists a configuration twice")
+    positive = ("num_runs", "interactions_per_iter", "td_updates_per_iter", "eval_every", "total_interactions",
+                "buffer_size", "batch_size", "hidden_size", "threads", "eval_chunk")
+    for name in positive:
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if not args.dims or min(args.dims) <= 0:
+        raise SystemExit(f"error: --dims must be positive state dimensions, got {args.dims}")
+    if args.num_critics < 2 and "min-target" in args.configs:
+        raise SystemExit("error: min-target needs --num-critics >= 2")
+    if args.num_critics < 1 or args.score_samples < 2:
+        raise SystemExit("error: --num-critics must be >= 1 and --score-samples >= 2")
+    if args.eval_every % args.interactions_per_iter or args.total_interactions % args.eval_every:
+        raise SystemExit("error: --eval-every must be a multiple of --interactions-per-iter, "
+                         "and --total-interactions a multiple of --eval-every")
+    if args.buffer_size < args.interactions_per_iter:
+        raise SystemExit("error: --buffer-size must hold at least one iteration (--interactions-per-iter)")
+    if not 0.0 < args.gamma < 1.0 or args.sigma <= 0 or args.learning_rate <= 0 or args.reward_scale <= 0:
+        raise SystemExit("error: need 0 < --gamma < 1 and positive --sigma, --learning-rate, --reward-scale")
+    if not 0.0 < args.gain_step <= 1.0 or not 0.0 < args.open_loop_radius < 1.0 / math.sqrt(args.gamma):
+        raise SystemExit("error: need 0 < --gain-step <= 1 and 0 < --open-loop-radius < 1/sqrt(gamma)")
+    return args
+
+
+# ----------------------------------------------------------------------------------------------------
+# LQR systems and exact closed forms (float64 numpy). Cost c = xᵀQx + uᵀRu, reward = -c,
+# x' = Ax + Bu + w, w ~ N(0, W), x₀ ~ N(0, S₀), actor u = Kx + σε, ε ~ N(0, I_m).
+# ----------------------------------------------------------------------------------------------------
+@dataclass
+class LQRSystem:
+    A: np.ndarray
+    B: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    W: np.ndarray
+    S0: np.ndarray
+
+
+def action_dim(n: int) -> int:
+    """Action dimension of the generated n-D systems: 1, 4, 8 for n = 2, 8, 16."""
+    return max(1, n // 2)
+
+
+def make_system(n: int, seed, open_loop_radius: float = 0.9, process_noise: float = 0.01) -> LQRSystem:
+    """Seeded random system: A = ρ M / spectral_radius(M) with M_ij ~ N(0, 1) (so K = 0 is stabilising
+    for ρ < 1/√γ), B_ij ~ N(0, 1/n) with m = action_dim(n) columns, Q = I_n, R = I_m,
+    W = process_noise I_n, S₀ = I_n."""
+    rng = np.random.default_rng(seed)
+    m = action_dim(n)
+    M = rng.standard_normal((n, n))
+    A = open_loop_radius * M / np.max(np.abs(np.linalg.eigvals(M)))
+    B = rng.standard_normal((n, m)) / np.sqrt(n)
+    return LQRSystem(A=A, B=B, Q=np.eye(n), R=np.eye(m), W=process_noise * np.eye(n), S0=np.eye(n))
+
+
+def closed_loop(sys: LQRSystem, K: np.ndarray, gamma: float) -> np.ndarray:
+    """A_K = A + BK; raises ValueError unless γ ρ(A_K)² < 1 (finite discounted cost)."""
+    AK = sys.A + sys.B @ K
+    if gamma * np.max(np.abs(np.linalg.eigvals(AK))) ** 2 >= 1.0:
+        raise ValueError("gain K does not stabilise the discounted system")
+    return AK
+
+
+def lyapunov_P(sys: LQRSystem, K: np.ndarray, gamma: float) -> np.ndarray:
+    """P = Q + KᵀRK + γ A_Kᵀ P A_K (discounted Lyapunov equation), so V(x) = xᵀPx + c_K."""
+    AK = closed_loop(sys, K, gamma)
+    return scipy.linalg.solve_discrete_lyapunov(np.sqrt(gamma) * AK.T, sys.Q + K.T @ sys.R @ K)
+
+
+def value_constant(sys: LQRSystem, P: np.ndarray, sigma: float, gamma: float) -> float:
+    """c_K = [σ² tr(R + γBᵀPB) + γ tr(PW)] / (1 - γ): the noise part of V(x) = xᵀPx + c_K."""
+    return (sigma**2 * np.trace(sys.R + gamma * sys.B.T @ P @ sys.B) + gamma * np.trace(P @ sys.W)) / (1.0 - gamma)
+
+
+def q_matrix(sys: LQRSystem, P: np.ndarray, gamma: float) -> np.ndarray:
+    """H with Q(x,u) = [x;u]ᵀ H [x;u] + q_constant: H = [[Q + γAᵀPA, γAᵀPB], [γBᵀPA, R + γBᵀPB]]."""
+    A, B = sys.A, sys.B
+    return np.block([[sys.Q + gamma * A.T @ P @ A, gamma * A.T @ P @ B],
+                     [gamma * B.T @ P @ A, sys.R + gamma * B.T @ P @ B]])
+
+
+def q_constant(sys: LQRSystem, P: np.ndarray, sigma: float, gamma: float) -> float:
+    """γ (tr(PW) + c_K): the action-independent constant of Q^π (cost convention)."""
+    return gamma * (np.trace(P @ sys.W) + value_constant(sys, P, sigma, gamma))
+
+
+def expected_cost(sys: LQRSystem, K: np.ndarray, sigma: float, gamma: float) -> float:
+    """J(K) = E_{x₀~N(0,S₀)} V(x₀) = tr(P S₀) + c_K (discounted cost; the return is -J)."""
+    P = lyapunov_P(sys, K, gamma)
+    return float(np.trace(P @ sys.S0) + value_constant(sys, P, sigma, gamma))
+
+
+def discounted_state_cov(sys: LQRSystem, K: np.ndarray, sigma: float, gamma: float) -> np.ndarray:
+    """Σ_γ = Σ_t γ^t E[x_t x_tᵀ] (unnormalised discounted second moment). From
+    E[x_{t+1}x_{t+1}ᵀ] = A_K E[x_t x_tᵀ] A_Kᵀ + σ²BBᵀ + W one gets (the issue's formula, verified, and
+    tested by Monte Carlo): Σ_γ = S₀ + γ A_K Σ_γ A_Kᵀ + γ(σ²BBᵀ + W)/(1 - γ).
+    The normalised visitation d^π_γ has second moment (1 - γ) Σ_γ."""
+    AK = closed_loop(sys, K, gamma)
+    noise = sigma**2 * sys.B @ sys.B.T + sys.W
+    return scipy.linalg.solve_discrete_lyapunov(np.sqrt(gamma) * AK, sys.S0 + gamma * noise / (1.0 - gamma))
+
+
+def gain_residual(sys: LQRSystem, P: np.ndarray, K: np.ndarray, gamma: float) -> np.ndarray:
+    """E_K = (R + γBᵀPB)K + γBᵀPA: ½ ∇_u Q(x, Kx) = E_K x."""
+    return (sys.R + gamma * sys.B.T @ P @ sys.B) @ K + gamma * sys.B.T @ P @ sys.A
+
+
+def policy_gradient(sys: LQRSystem, K: np.ndarray, sigma: float, gamma: float) -> np.ndarray:
+    """∇_K J = 2 E_K Σ_γ for the COST J (negate for the reward); zero at the discounted Riccati gain."""
+    P = lyapunov_P(sys, K, gamma)
+    return 2.0 * gain_residual(sys, P, K, gamma) @ discounted_state_cov(sys, K, sigma, gamma)
+
+
+def riccati_gain(sys: LQRSystem, gamma: float) -> np.ndarray:
+    """Optimal discounted gain K* = -γ(R + γBᵀP*B)⁻¹BᵀP*A, P* from the DARE of (√γA, √γB, Q, R);
+    σ does not change it."""
+    P = scipy.linalg.solve_discrete_are(np.sqrt(gamma) * sys.A, np.sqrt(gamma) * sys.B, sys.Q, sys.R)
+    return -gamma * np.linalg.solve(sys.R + gamma * sys.B.T @ P @ sys.B, sys.B.T @ P @ sys.A)
+
+
+def gain_step(sys: LQRSystem, K: np.ndarray, gamma: float, step: float) -> np.ndarray:
+    """The documented improvement of the shared policy: a damped Gauss-Newton (natural-gradient) step
+    K <- K - step (R + γBᵀPB)⁻¹ ∇_K J Σ_γ⁻¹ / 2 = K - step (R + γBᵀPB)⁻¹ E_K, i.e. a convex
+    combination of K and the policy-iteration gain; it decreases J and keeps K stabilising for step <= 1."""
+    P = lyapunov_P(sys, K, gamma)
+    return K - step * np.linalg.solve(sys.R + gamma * sys.B.T @ P @ sys.B, gain_residual(sys, P, K, gamma))
+
+
+def target_gradient(sys: LQRSystem, K: np.ndarray, sigma: float, gamma: float, reward_scale: float = 1.0):
+    """What the estimators below converge to for the exact critic reward_scale * Q^π_reward on states
+    drawn from d^π_γ (Figure 3's E_{s~d^π} ∇Q^π): -reward_scale (1 - γ) ∇_K J."""
+    return -reward_scale * (1.0 - gamma) * policy_gradient(sys, K, sigma, gamma)
+
+
+def exact_critic(sys: LQRSystem, K: np.ndarray, sigma: float, gamma: float, reward_scale: float = 1.0):
+    """Critic callable (states [..., N, n], actions [..., N, m]) -> [..., N] returning the exact
+    reward_scale * Q^π(s, a) of the reward -c (torch, differentiable)."""
+    P = lyapunov_P(sys, K, gamma)
+    H = q_matrix(sys, P, gamma)
+    const = q_constant(sys, P, sigma, gamma)
+
+    def critic(states, actions):
+        z = torch.cat([states, actions], dim=-1)
+        Ht = torch.as_tensor(H, dtype=z.dtype)
+        return -reward_scale * (((z @ Ht) * z).sum(-1) + const)
+
+    return critic
+
+
+def collect_rollout(systems, K: np.ndarray, sigma: float, gamma: float, num_steps: int, rng: np.random.Generator):
+    """One on-policy trajectory of num_steps interactions per system (vectorised over systems).
+    After each step the episode ends with probability 1 - γ and the next state is redrawn from
+    N(0, S₀); visited states are then distributed as the normalised discounted visitation d^π_γ, so
+    E_D[∇_u Q^π(s, Ks) sᵀ] = (1 - γ) ∇_K J exactly. The reset is a sampling device, not a terminal
+    state: the stored s' is always Ax + Bu + w and TD always bootstraps.
+    K: [R, m, n]. Returns float64 arrays s [R, T, n], a [R, T, m], cost [R, T], s' [R, T, n]."""
+    A, B, Qc, Rc = (np.stack([getattr(s, f) for s in systems]) for f in ("A", "B", "Q", "R"))
+    Lw = np.stack([np.linalg.cholesky(s.W) for s in systems])
+    L0 = np.stack([np.linalg.cholesky(s.S0) for s in systems])
+    num_sys, n, m = B.shape
+    eps = rng.standard_normal((num_steps, num_sys, m))
+    noise = np.einsum("rij,trj->tri", Lw, rng.standard_normal((num_steps, num_sys, n)))
+    fresh = np.einsum("rij,trj->tri", L0, rng.standard_normal((num_steps + 1, num_sys, n)))
+    resets = rng.random((num_steps, num_sys)) > gamma
+    states, actions = np.empty((num_sys, num_steps, n)), np.empty((num_sys, num_steps, m))
+    next_states, costs = np.empty((num_sys, num_steps, n)), np.empty((num_sys, num_steps))
+    x = fresh[-1]
+    for t in range(num_steps):
+        u = np.einsum("rmn,rn->rm", K, x) + sigma * eps[t]
+        x2 = np.einsum("rij,rj->ri", A, x) + np.einsum("rij,rj->ri", B, u) + noise[t]
+        states[:, t], actions[:, t], next_states[:, t] = x, u, x2
+        costs[:, t] = np.einsum("ri,rij,rj->r", x, Qc, x) + np.einsum("ri,rij,rj->r", u, Rc, u)
+        x = np.where(resets[t][:, None], fresh[t], x2)
+    return states, actions, costs, next_states
+
+
+# ----------------------------------------------------------------------------------------------------
+# Critic configurations, replay buffer and the batched critic ensemble.
+# ----------------------------------------------------------------------------------------------------
+def config_settings(config: str) -> dict:
+    """What each Appendix E configuration changes relative to the default (off-policy)."""
+    if config not in CONFIGS:
+        raise SystemExit(f"error: unknown configuration {config!r}; choose from {', '.join(CONFIGS)}")
+    return dict(on_policy=config == "on-policy", min_target=config == "min-target", layernorm=config != "no-layernorm")
+
+
+def buffer_window(config: str, args: Args) -> int:
+    """Newest transitions a configuration's critics may sample: only the current policy's
+    interactions_per_iter for on-policy (older data discarded), the whole replay buffer otherwise."""
+    return args.interactions_per_iter if config_settings(config)["on_policy"] else args.buffer_size
+
+
+class ReplayBuffer:
+    """FIFO storage of (s, a, r, s') per run, shared by all configurations of that run (the same data
+    distribution, Appendix E); configurations differ only in the window of newest transitions
+    they sample from (`buffer_window`)."""
+
+    def __init__(self, num_runs: int, capacity: int, n: int, m: int):
+        self.capacity, self.n, self.m = capacity, n, m
+        self.data = torch.zeros(num_runs, capacity, 2 * n + m + 1)
+        self.ptr, self.size = 0, 0
+
+    def add(self, states, actions, rewards, next_states):
+        rows = torch.cat([torch.as_tensor(x, dtype=torch.float32) for x in
+                          (states, actions, np.asarray(rewards)[..., None], next_states)], dim=-1)
+        rows = rows[:, -self.capacity:]  # more than capacity at once: only the newest survive
+        self.data[:, (self.ptr + torch.arange(rows.shape[1])) % self.capacity] = rows
+        self.ptr = int((self.ptr + rows.shape[1]) % self.capacity)
+        self.size = min(self.size + rows.shape[1], self.capacity)
+
+    def newest_indices(self, window: int) -> torch.Tensor:
+        """Storage positions of the newest min(window, size) transitions, newest first."""
+        return (self.ptr - 1 - torch.arange(min(window, self.size))) % self.capacity
+
+    def contents(self, run: int, window: int) -> torch.Tensor:
+        """The transitions a configuration with this window can see, as rows [s, a, r, s']."""
+        return self.data[run, self.newest_indices(window)]
+
+    def sample(self, group_runs: torch.Tensor, group_windows: torch.Tensor, batch_size: int, generator):
+        """One minibatch per group (run, configuration), uniform over that group's window."""
+        windows = torch.clamp(group_windows, max=self.size)
+        offsets = (torch.rand(len(group_runs), batch_size, generator=generator) * windows[:, None]).long()
+        rows = self.data[group_runs[:, None], (self.ptr - 1 - offsets) % self.capacity]
+        n, m = self.n, self.m
+        return rows[..., :n], rows[..., n:n + m], rows[..., n + m], rows[..., n + m + 1:]
+
+
+class BatchedCritic(torch.nn.Module):
+    """num_models independent PPO+ critics Q(s, a) as one batched-matmul network (weights
+    [num_models, in, out], torch.baddbmm): Linear -> LayerNorm -> tanh, twice, then Linear -> 1.
+    `layernorm` ([num_models] bool) switches LayerNorm off per model (the no-layernorm configuration)."""
+
+    def __init__(self, num_models: int, in_dim: int, hidden: int, layernorm, generator=None):
+        super().__init__()
+        sizes = [in_dim, hidden, hidden, 1]
+        self.weights, self.biases = torch.nn.ParameterList(), torch.nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):  # torch.nn.Linear's default initialisation
+            bound = 1.0 / math.sqrt(fan_in)
+            for plist, shape in ((self.weights, (num_models, fan_in, fan_out)), (self.biases, (num_models, 1, fan_out))):
+                plist.append(torch.nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound))
+        self.ln_gain = torch.nn.Parameter(torch.ones(2, num_models, 1, hidden))
+        self.ln_bias = torch.nn.Parameter(torch.zeros(2, num_models, 1, hidden))
+        self.register_buffer("layernorm", torch.as_tensor(layernorm, dtype=torch.bool).reshape(num_models))
+
+    def forward(self, states, actions):
+        """states [num_models, N, n], actions [num_models, N, m] -> Q [num_models, N]."""
+        h = torch.cat([states, actions], dim=-1)
+        use_ln = self.layernorm[:, None, None]
+        for i in range(2):
+            h = torch.baddbmm(self.biases[i], h, self.weights[i])
+            normed = torch.nn.functional.layer_norm(h, h.shape[-1:]) * self.ln_gain[i] + self.ln_bias[i]
+            h = torch.tanh(torch.where(use_ln, normed, h))
+        return torch.baddbmm(self.biases[2], h, self.weights[2]).squeeze(-1)
+
+
+# ----------------------------------------------------------------------------------------------------
+# TD target, gradient estimators, cosine.
+# ----------------------------------------------------------------------------------------------------
+def td_targets(rewards, q_next, gamma: float, min_target):
+    """PPO+ critic targets without target network (Algorithm 1, line 12, computed under no-grad with
+    the current critics). Plain (not soft) targets: for a fixed σ the entropy term only shifts Q^π by
+    a constant and leaves ∇_K unchanged, so the exact Q^π above stays the regression target.
+    rewards [G, B]; q_next [G, C, B] = Q_i(s', a'), a' ~ π(s'), for the C critics of group G;
+    min_target [G] bool. Returns y [G, C, B]: r + γ Q_i(s', a'), or r + γ min_j Q_j(s', a') (min-target)."""
+    boot_min = q_next.min(dim=1, keepdim=True).values.expand_as(q_next)
+    boot = torch.where(torch.as_tensor(min_target, dtype=torch.bool)[:, None, None], boot_min, q_next)
+    return rewards[:, None, :] + gamma * boot
+
+
+def _chunks(states, chunk: int):
+    return [states[..., i:i + chunk, :] for i in range(0, states.shape[-2], chunk)]
+
+
+def pathwise_gradient(critic, states, K, chunk: int = 1000):
+    """Deterministic (pathwise) estimate E_{s∈D}[∇_u Q̂(s, u)|_{u=Ks} sᵀ] (Figure 3's E_{s~d^π}∇Q^π).
+    critic: callable (states, actions) -> Q; states [..., N, n]; K [..., m, n]. Returns [..., m, n]."""
+    total = 0.0
+    for s in _chunks(states, chunk):
+        u = (s @ K.transpose(-1, -2)).detach().requires_grad_(True)
+        (grad_u,) = torch.autograd.grad(critic(s, u).sum(), u)
+        total = total + grad_u.transpose(-1, -2) @ s
+    return total / states.shape[-2]
+
+
+def score_gradient(critic, states, K, sigma: float, num_samples: int, generator=None, chunk: int = 1000):
+    """Score-function (likelihood-ratio) estimate with baseline:
+    E_{s∈D, a~π(s)}[(Q̂(s, a) - b(s)) ∇_K log π(a|s)], ∇_K log π(a|s) = (a - Ks)sᵀ/σ² = ε sᵀ/σ,
+    num_samples actions per state and the leave-one-out baseline b(s) = mean of Q̂(s, ·) over the
+    other actions (an unbiased V̂(s) = E_a Q̂(s, a)). Returns [..., m, n]."""
+    total = 0.0
+    with torch.no_grad():
+        for s in _chunks(states, chunk):
+            mean_u = s @ K.transpose(-1, -2)
+            eps = torch.randn((num_samples, *mean_u.shape), generator=generator, dtype=s.dtype)
+            q = torch.stack([critic(s, mean_u + sigma * e) for e in eps])
+            adv = q - (q.sum(0, keepdim=True) - q) / (num_samples - 1)
+            total = total + ((adv.unsqueeze(-1) * eps).sum(0).transpose(-1, -2) @ s)
+    return total / (states.shape[-2] * num_samples * sigma)
+
+
+def cosine_similarity(g, g_true):
+    """Cosine between gradient matrices (flattened over the last two axes)."""
+    g, g_true = g.flatten(-2), g_true.flatten(-2)
+    return (g * g_true).sum(-1) / (g.norm(dim=-1) * g_true.norm(dim=-1)).clamp_min(1e-30)
+
+
+def relative_error(g, g_true):
+    """||g - g_true||_F / ||g_true||_F."""
+    return (g - g_true).flatten(-2).norm(dim=-1) / g_true.flatten(-2).norm(dim=-1).clamp_min(1e-30)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The study.
+# ----------------------------------------------------------------------------------------------------
+def make_ensemble(args: Args, n: int, generator=None):
+    """One batched ensemble for all runs x configurations x critics of dimension n. Groups are
+    (run, configuration), group = run * len(configs) + config; model = group * num_critics + critic.
+    Returns the critic and, per group, its run, buffer window and min-target flag."""
+    R, C = args.num_runs, args.num_critics
+    settings = [config_settings(c) for c in args.configs] * R
+    group_runs = torch.arange(R).repeat_interleave(len(args.configs))
+    group_windows = torch.tensor([buffer_window(c, args) for c in args.configs] * R)
+    min_target = torch.tensor([s["min_target"] for s in settings])
+    layernorm = torch.tensor([s["layernorm"] for s in settings]).repeat_interleave(C)
+    critic = BatchedCritic(len(settings) * C, n + action_dim(n), args.hidden_size, layernorm, generator)
+    return critic, group_runs, group_windows, min_target
+
+
+def study_dimension(args: Args, n: int) -> list:
+    """All runs and configurations of one state dimension, trained as one batched ensemble
+    (Appendix E protocol). Returns CSV rows (dicts)."""
+    m, R, C = action_dim(n), args.num_runs, args.num_critics
+    rng = np.random.default_rng([args.seed, n])
+    gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    systems = [make_system(n, [args.seed, n, run], args.open_loop_radius, args.process_noise) for run in range(R)]
+    K = np.zeros((R, m, n))  # K = 0 is stabilising: spectral_radius(A) < 1/√γ
+    critic, group_runs, group_windows, min_target = make_ensemble(args, n, gen)
+    G = len(group_runs)
+    optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    buffer = ReplayBuffer(R, args.buffer_size, n, m)
+    per_model = lambda x: x.repeat_interleave(C, dim=0)  # noqa: E731  [G, ...] -> [G*C, ...]
+    rows = []
+    for it in range(args.total_interactions // args.interactions_per_iter):
+        # Appendix E: interactions_per_iter on-policy interactions of the shared policy K ...
+        s, a, cost, s2 = collect_rollout(systems, K, args.sigma, args.gamma, args.interactions_per_iter, rng)
+        buffer.add(s, a, -args.reward_scale * cost, s2)
+        K_groups = torch.as_tensor(K, dtype=torch.float32)[group_runs]
+        # ... then td_updates_per_iter TD updates of every critic (each configuration from its window).
+        for _ in range(args.td_updates_per_iter):
+            bs, ba, br, bs2 = buffer.sample(group_runs, group_windows, args.batch_size, gen)
+            with torch.no_grad():
+                ba2 = bs2 @ K_groups.transpose(-1, -2) + args.sigma * torch.randn(ba.shape, generator=gen)
+                q_next = critic(per_model(bs2), per_model(ba2)).view(G, C, -1)
+                y = td_targets(br, q_next, args.gamma, min_target)
+            q = critic(per_model(bs), per_model(ba)).view(G, C, -1)
+            loss = ((q - y) ** 2).mean(-1).sum()  # independent critics: per-model losses summed
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        interactions = (it + 1) * args.interactions_per_iter
+        if interactions % args.eval_every == 0:  # Figure 3: evaluated every eval_every interactions
+            rows += evaluate(args, n, interactions, critic, systems, K, s, group_runs, gen)
+        # The shared policy improves by the documented step; every configuration sees the same states.
+        K = np.stack([gain_step(sys, k, args.gamma, args.gain_step) for sys, k in zip(systems, K)])
+    return rows
+
+
+def evaluate(args: Args, n: int, interactions: int, critic, systems, K, states, group_runs, gen) -> list:
+    """Cosine / relative error of each critic's gradient estimates against the exact target
+    -reward_scale (1 - γ) ∇_K J, on the current policy's interactions (states [R, T, n])."""
+    C = args.num_critics
+    truth = torch.as_tensor(np.stack([target_gradient(sys, k, args.sigma, args.gamma, args.reward_scale)
+                                      for sys, k in zip(systems, K)]), dtype=torch.float32)
+    model_runs = group_runs.repeat_interleave(C)
+    s = torch.as_tensor(states, dtype=torch.float32)[model_runs]
+    Km = torch.as_tensor(K, dtype=torch.float32)[model_runs]
+    estimates = dict(pathwise=pathwise_gradient(critic, s, Km, args.eval_chunk),
+                     score=score_gradient(critic, s, Km, args.sigma, args.score_samples, gen, args.eval_chunk))
+    rows = []
+    for estimator, g in estimates.items():
+        cos, rel = cosine_similarity(g, truth[model_runs]), relative_error(g, truth[model_runs])
+        for model in range(len(model_runs)):
+            group, critic_id = divmod(model, C)
+            rows.append(dict(dimension=n, configuration=args.configs[group % len(args.configs)],
+                             run=int(model_runs[model]), interactions=interactions, critic=critic_id,
+                             estimator=estimator, cosine=float(cos[model]), relative_error=float(rel[model])))
+    return rows
+
+
+def write_csv(rows, path: str):
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def plot_figure3(rows, args: Args, path: str):
+    """Figure 3 style: one panel per dimension, box plot of the cosine per configuration
+    (pathwise estimator filled, score-function estimator hatched)."""
+    fig, axes = plt.subplots(1, len(args.dims), figsize=(4.5 * len(args.dims), 4), squeeze=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, n in zip(axes[0], args.dims):
+        for e, estimator in enumerate(ESTIMATORS):
+            data = [[r["cosine"] for r in rows if (r["dimension"], r["configuration"], r["estimator"]) == (n, c, estimator)]
+                    for c in args.configs]
+            box = ax.boxplot(data, positions=np.arange(len(args.configs)) + (e - 0.5) * 0.38, widths=0.34,
+                             patch_artist=True, showfliers=False)
+            for patch, color in zip(box["boxes"], colors):
+                patch.set(facecolor=color, alpha=0.8 if e == 0 else 0.35, hatch=None if e == 0 else "//")
+        ax.set_xticks(np.arange(len(args.configs)), args.configs, rotation=20)
+        ax.set_title(f"{n}D LQR")
+        lowest = min([r["cosine"] for r in rows if r["dimension"] == n], default=-1.0)
+        ax.set_ylim(max(-1.05, lowest - 0.05), 1.02)
+        ax.axhline(1.0, color="gray", lw=0.5)
+    axes[0][0].set_ylabel("cosine(estimated, true ∇_K J)")
+    fig.suptitle(f"{args.exp_name}: {args.num_runs} runs; filled: pathwise ∇_u Q̂, hatched: score function with baseline")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main():
+    args = finalize_args(tyro.cli(Args))
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    torch.use_deterministic_algorithms(args.torch_deterministic)
+    os.makedirs(args.results_dir, exist_ok=True)
+    start, rows = time.time(), []
+    for n in args.dims:
+        rows += study_dimension(args, n)
+        for config in args.configs:
+            mean = {e: np.mean([r["cosine"] for r in rows if (r["dimension"], r["configuration"], r["estimator"]) == (n, config, e)])
+                    for e in ESTIMATORS}
+            print(f"{n:>3}D {config:<13} mean cosine pathwise {mean['pathwise']:+.3f} score {mean['score']:+.3f}")
+        print(f"    {n}D done after {time.time() - start:.0f}s", flush=True)
+    write_csv(rows, os.path.join(args.results_dir, CSV_NAME))
+    plot_figure3(rows, args, os.path.join(args.results_dir, FIGURE_NAME))
+    print(f"wrote {os.path.join(args.results_dir, CSV_NAME)} and {FIGURE_NAME} ({time.time() - start:.0f}s)")
+
+
+if __name__ == "__main__":
+    main()
