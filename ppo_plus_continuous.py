@@ -475,8 +475,10 @@ def train(args: Args, device):
     alpha_optimizer = optim.Adam([log_alpha], lr=args.learning_rate) if autotune else None
     target_entropy = -args.target_entropy_scale * act_dim
 
+    alpha_is_zero = not args.entropy or args.alpha == 0
+
     def current_alpha() -> torch.Tensor:
-        return log_alpha.detach().exp() if args.entropy and args.alpha != 0 else torch.zeros((), device=device)
+        return torch.zeros((), device=device) if alpha_is_zero else log_alpha.detach().exp()
 
     buffer = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
 
@@ -509,6 +511,9 @@ def train(args: Args, device):
         if not args.off_policy_critic:
             buffer.clear()
         buffer.add(flat["obs"], flat["actions"], flat["rewards"], flat["next_obs"], flat["terminations"])
+        # V(s'_t) is V(s_{t+1}) inside an episode; it is evaluated apart only where s'_t is not s_{t+1}
+        cut = D["dones"].bool() & ~D["terminations"].bool()
+        cut[-1] = True
         t_rollout = time.time() - t_rollout
 
         timings = dict(critic=0.0, advantage=0.0, actor=0.0)
@@ -533,9 +538,6 @@ def train(args: Args, device):
             t0 = time.time()
             with torch.no_grad():
                 values = soft_values(critics, actor, D["obs"], alpha, args.num_action_samples)
-                # V(s'_t) is V(s_{t+1}) inside an episode; evaluate it only where s'_t differs from s_{t+1}
-                cut = D["dones"].bool() & ~D["terminations"].bool()
-                cut[-1] = True
                 next_values = torch.cat([values[1:], torch.zeros_like(values[:1])])
                 next_values[cut] = soft_values(critics, actor, D["next_obs"][cut], alpha, args.num_action_samples)
                 mean, log_std = actor(D["obs"])
