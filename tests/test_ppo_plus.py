@@ -221,8 +221,13 @@ ABLATIONS = {
 
 @pytest.mark.parametrize("env_id", ["Hopper-v5", "dm_control/dog-stand-v0"])
 @pytest.mark.parametrize("name", ABLATIONS)
-def test_every_ablation_runs_and_logs(in_tmp, env_id, name):
+def test_every_ablation_runs_and_logs(in_tmp, monkeypatch, env_id, name):
+    seen = {"lam": set(), "min_target": set()}  # what train() hands the math functions
+    soft_gae, critic_targets = ppo.soft_gae, ppo.critic_targets
+    monkeypatch.setattr(ppo, "soft_gae", lambda *a: seen["lam"].add(a[-1]) or soft_gae(*a))
+    monkeypatch.setattr(ppo, "critic_targets", lambda *a: seen["min_target"].add(a[-1]) or critic_targets(*a))
     out = run("--env-id", env_id, "--total-timesteps", "600", *ABLATIONS[name])
+    assert seen == {"lam": {0.0 if name == "no-gae" else 0.5}, "min_target": {name == "min-target"}}
     scalars = read_scalars(out.run_dir)
     assert LOSS_KEYS <= set(scalars)
     assert [s for s, _ in scalars["losses/qf_loss"]] == [200, 400, 600]
