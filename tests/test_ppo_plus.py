@@ -222,12 +222,14 @@ ABLATIONS = {
 @pytest.mark.parametrize("env_id", ["Hopper-v5", "dm_control/dog-stand-v0"])
 @pytest.mark.parametrize("name", ABLATIONS)
 def test_every_ablation_runs_and_logs(in_tmp, monkeypatch, env_id, name):
-    seen = {"lam": set(), "min_target": set()}  # what train() hands the math functions
-    soft_gae, critic_targets = ppo.soft_gae, ppo.critic_targets
+    seen = {"lam": set(), "min_target": set(), "num_envs": set()}  # what train() hands the functions
+    soft_gae, critic_targets, make_vector_env = ppo.soft_gae, ppo.critic_targets, ppo.make_vector_env
     monkeypatch.setattr(ppo, "soft_gae", lambda *a: seen["lam"].add(a[-1]) or soft_gae(*a))
     monkeypatch.setattr(ppo, "critic_targets", lambda *a: seen["min_target"].add(a[-1]) or critic_targets(*a))
+    monkeypatch.setattr(ppo, "make_vector_env", lambda *a: seen["num_envs"].add(a[-1]) or make_vector_env(*a))
     out = run("--env-id", env_id, "--total-timesteps", "600", *ABLATIONS[name])
-    assert seen == {"lam": {0.0 if name == "no-gae" else 0.5}, "min_target": {name == "min-target"}}
+    assert seen == {"lam": {0.0 if name == "no-gae" else 0.5}, "min_target": {name == "min-target"},
+                    "num_envs": {2 if name == "two-envs" else 1}}
     scalars = read_scalars(out.run_dir)
     assert LOSS_KEYS <= set(scalars)
     assert [s for s, _ in scalars["losses/qf_loss"]] == [200, 400, 600]
