@@ -1,0 +1,600 @@
+# PPO for continuous control, the baseline of "Revisiting Proximal Policy Optimization" (Tables 1-2, Figure 1).
+# CleanRL's ppo_continuous_action.py made gymnasium-1.x-correct; --config ours is the paper's "PPO (ours)",
+# and every sensitivity flag of Figure 1 is in here. Usage, flags and what is logged: README.md.
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, replace
+from types import SimpleNamespace
+from typing import Literal, Optional
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for --capture-video
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda will be used when it is available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "ppo-plus"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to record videos of the first evaluation episode of each evaluation (in `videos/{run_name}`)"""
+    save_model: bool = False
+    """whether to save the agent and its normalisers to `runs/{run_name}/{exp_name}.cleanrl_model` at the end of training"""
+    eval_checkpoint: Optional[str] = None
+    """path of a saved model: evaluate it deterministically for --eval-episodes episodes and exit"""
+    progress_bar: bool = True
+    """whether to show a progress bar with step, SPS and the last return"""
+
+    # Algorithm specific arguments (defaults: CleanRL's PPO; --config ours: the paper's "PPO (ours)", Table 2)
+    config: Literal["cleanrl", "ours"] = "cleanrl"
+    """preset of defaults; `ours` sets --hidden-size 256 --layer-norm --num-steps 5000 --minibatch-size 250
+    (Table 2) and leaves everything else as CleanRL's; flags given explicitly override the preset"""
+    env_id: str = "Hopper-v5"
+    """the id of the environment (MuJoCo-v5, or DM-Control as `dm_control/dog-stand-v0`)"""
+    total_timesteps: int = 1000000
+    """total timesteps of the experiments"""
+    learning_rate: float = 3e-4
+    """the learning rate of the optimizer (Adam, eps 1e-5)"""
+    anneal_lr: bool = True
+    """linear learning-rate annealing to 0 over the run (Table 1: learning rate scheduler)"""
+    num_envs: int = 1
+    """the number of parallel game environments"""
+    num_steps: int = 2048
+    """env steps per update, summed over all envs (ours: 5000, Table 2 N_e)"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.95
+    """the lambda of GAE (Figure 1 also uses 0.0 and 0.7)"""
+    num_minibatches: Optional[int] = None
+    """the number of minibatches per epoch (default 32); give it or --minibatch-size"""
+    minibatch_size: Optional[int] = None
+    """the minibatch size (default --num-steps / --num-minibatches; ours: 250)"""
+    update_epochs: int = 10
+    """the K epochs to update the policy"""
+    norm_obs: bool = True
+    """observation normalisation by running mean/std, clipped to +-10 (Table 1; --no-norm-obs: Figure 1)"""
+    norm_reward: bool = True
+    """reward scaling by the running std of the discounted return, clipped to +-10 (Table 1; Figure 1)"""
+    norm_adv: bool = True
+    """advantage normalisation per minibatch (Table 1)"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: bool = True
+    """the clipped value loss of PPO's reference code (Table 1: clip critic target)"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy"""
+    vf_coef: float = 0.5
+    """coefficient of the value function"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the gradient clipping (actor and critic together)"""
+    target_kl: Optional[float] = None
+    """the target KL divergence threshold: stop the epochs of an update once approx_kl exceeds it"""
+    hidden_size: int = 64
+    """the width of the two hidden layers of the actor and of the critic (ours: 256)"""
+    layer_norm: bool = False
+    """LayerNorm after each hidden layer of actor and critic (ours: on)"""
+    eval_every: int = 20000
+    """evaluate the deterministic policy every this many env steps"""
+    eval_episodes: int = 10
+    """the number of evaluation episodes"""
+
+
+CONFIGS = {
+    "cleanrl": dict(num_minibatches=32),
+    "ours": dict(hidden_size=256, layer_norm=True, num_steps=5000, minibatch_size=250),  # Table 2, "PPO (ours)"
+}
+MINIBATCH_FIELDS = ("num_minibatches", "minibatch_size")
+
+
+def parse_args(argv=None) -> Args:
+    """tyro twice: the first pass reads --config, the second parses on top of the preset so explicit flags win.
+    A preset sets one of the minibatch fields; giving either on the command line replaces that choice."""
+    first = tyro.cli(Args, args=argv)
+    preset = dict(CONFIGS[first.config])
+    if any(getattr(first, f) is not None for f in MINIBATCH_FIELDS):
+        preset = {k: v for k, v in preset.items() if k not in MINIBATCH_FIELDS}
+    args = tyro.cli(Args, args=argv, default=replace(first, **preset)) if preset else first
+    if args.minibatch_size is None:  # the other one derived; check_args refuses what does not divide
+        args.minibatch_size = args.num_steps // max(args.num_minibatches, 1)
+    if args.num_minibatches is None:
+        args.num_minibatches = args.num_steps // max(args.minibatch_size, 1)
+    return args
+
+
+def check_args(args: Args) -> None:
+    """Refuses flag values that cannot work, with one line each, before anything is built."""
+    problems = [
+        (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
+        (args.num_steps % args.num_envs != 0, "--num-steps must be divisible by --num-envs"),
+        (args.minibatch_size < 1 or args.num_minibatches < 1 or args.num_envs < 1,
+         "--minibatch-size, --num-minibatches and --num-envs must be positive"),
+        (args.minibatch_size * args.num_minibatches != args.num_steps,
+         f"--num-steps {args.num_steps} is not --num-minibatches {args.num_minibatches} "
+         f"minibatches of --minibatch-size {args.minibatch_size}"),
+        (args.update_epochs < 1, "--update-epochs must be at least 1"),
+        (args.hidden_size < 1, "--hidden-size must be positive"),
+        (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
+        (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
+        (args.clip_coef <= 0, "--clip-coef must be positive"),
+        (args.eval_every < 1 or args.eval_episodes < 1, "--eval-every and --eval-episodes must be positive"),
+    ]
+    for failed, message in problems:
+        if failed:
+            raise SystemExit(f"error: {message}")
+
+
+# ---------------------------------------------------------------- environments
+def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
+    """One env with float32 observations; DM-Control tasks come through shimmy with flattened observations."""
+    try:
+        if env_id.startswith("dm_control/"):
+            import shimmy
+
+            gym.register_envs(shimmy)
+        env = gym.make(env_id, render_mode=render_mode)
+    except gym.error.Error as e:
+        raise SystemExit(f"error: cannot make --env-id {env_id!r}: {e}")
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise SystemExit(f"error: {env_id} has a {type(env.action_space).__name__} action space; PPO needs a continuous Box")
+    if isinstance(env.observation_space, gym.spaces.Dict):
+        env = gym.wrappers.FlattenObservation(env)
+    space = env.observation_space
+    float32_space = gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
+    env = gym.wrappers.TransformObservation(env, lambda obs: obs.astype(np.float32), float32_space)
+    return gym.wrappers.RecordEpisodeStatistics(env)
+
+
+def make_vector_env(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
+    """SAME_STEP autoreset: a done step returns the reset observation and the true final one in infos,
+    so no transition ever starts from a final observation or ignores its action."""
+    return gym.vector.SyncVectorEnv(
+        [lambda: make_env(env_id) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+
+
+# ---------------------------------------------------------------- normalisers (part of the saved model)
+class RunningMeanStd:
+    """Running mean and variance by the parallel algorithm (Chan et al.), as gymnasium's and CleanRL's wrappers."""
+
+    def __init__(self, shape=(), epsilon: float = 1e-4):
+        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), epsilon
+
+    def update(self, x: np.ndarray) -> None:
+        batch_count = x.shape[0]
+        batch_mean = x.sum(0) / batch_count  # sums, not np.mean/np.var: measured 10% off a Hopper rollout
+        batch_var = np.square(x - batch_mean).sum(0) / batch_count
+        delta, total = batch_mean - self.mean, self.count + batch_count
+        m2 = self.var * self.count + batch_var * batch_count + delta**2 * self.count * batch_count / total
+        self.mean, self.var, self.count = self.mean + delta * batch_count / total, m2 / total, total
+
+    def state_dict(self) -> dict:
+        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": self.count}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mean, self.var, self.count = state["mean"].copy(), state["var"].copy(), state["count"]
+
+
+class ObsNormalizer(RunningMeanStd):
+    """(obs - mean) / sqrt(var + 1e-8) clipped to +-clip, over [N, obs_dim] batches; disabled it is the identity.
+    Statistics change only through update(), which only the training rollout calls: evaluation is frozen."""
+
+    def __init__(self, obs_dim: int, enabled: bool = True, clip: float = 10.0, epsilon: float = 1e-8):
+        super().__init__((obs_dim,))
+        self.enabled, self.clip, self.epsilon = enabled, clip, epsilon
+
+    def update(self, obs: np.ndarray) -> None:
+        if self.enabled:
+            super().update(obs)
+
+    def normalize(self, obs: np.ndarray) -> np.ndarray:
+        if not self.enabled:
+            return obs
+        return np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip, self.clip).astype(np.float32)
+
+
+class RewardNormalizer(RunningMeanStd):
+    """Reward scaling of PPO's reference code: r / sqrt(var(G) + 1e-8) clipped to +-clip, where G = gamma G + r is
+    each env's running discounted return, restarted at every episode end; disabled it is the identity."""
+
+    def __init__(self, num_envs: int, gamma: float, enabled: bool = True, clip: float = 10.0, epsilon: float = 1e-8):
+        super().__init__(())
+        self.returns = np.zeros(num_envs)
+        self.enabled, self.gamma, self.clip, self.epsilon = enabled, gamma, clip, epsilon
+
+    def __call__(self, rewards: np.ndarray, dones: np.ndarray) -> np.ndarray:
+        if not self.enabled:
+            return rewards
+        self.returns = self.returns * self.gamma + rewards
+        super().update(self.returns)
+        self.returns[dones] = 0.0
+        return np.clip(rewards / np.sqrt(self.var + self.epsilon), -self.clip, self.clip)
+
+
+# ---------------------------------------------------------------- networks
+def layer_init(layer: nn.Linear, std: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, 0.0)
+    return layer
+
+
+def mlp(fan_in: int, fan_out: int, hidden: int, layer_norm: bool, out_std: float) -> nn.Sequential:
+    """fan_in -> hidden -> hidden -> fan_out with tanh activations, optional LayerNorm, CleanRL's orthogonal init."""
+    layers = []
+    for size_in in (fan_in, hidden):
+        layers.append(layer_init(nn.Linear(size_in, hidden), std=math.sqrt(2)))
+        if layer_norm:
+            layers.append(nn.LayerNorm(hidden))
+        layers.append(nn.Tanh())
+    layers.append(layer_init(nn.Linear(hidden, fan_out), std=out_std))
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """Unbounded Gaussian with a state-independent log-std (Table 1: no bounded actor); the env receives the
+    sample clipped to the Box (CleanRL's ClipAction), the batch keeps the unclipped sample."""
+
+    def __init__(self, obs_dim: int, action_space: gym.spaces.Box, hidden: int, layer_norm: bool):
+        super().__init__()
+        act_dim = int(np.prod(action_space.shape))
+        self.mean = mlp(obs_dim, act_dim, hidden, layer_norm, out_std=0.01)
+        self.log_std = nn.Parameter(torch.zeros(1, act_dim))
+        self.action_low, self.action_high = action_space.low.copy(), action_space.high.copy()
+
+    def forward(self, obs: torch.Tensor):
+        mean = self.mean(obs)
+        return mean, self.log_std.expand_as(mean)
+
+    def env_action(self, action: np.ndarray) -> np.ndarray:
+        return np.clip(action, self.action_low, self.action_high)
+
+
+def numpy_forward(net: nn.Sequential):
+    """A NumPy snapshot of an mlp() for batch-1 acting: the same function, with none of torch's per-module
+    call overhead (measured: a 64x64 actor step 6 us instead of 27 us)."""
+
+    def layer_norm(x, weight, bias, eps):
+        centred = x - x.mean(-1, keepdims=True)
+        return centred / np.sqrt((centred * centred).mean(-1, keepdims=True) + eps) * weight + bias
+
+    ops = []
+    for layer in net:
+        params = [p.detach().cpu().numpy().copy() for p in layer.parameters()]
+        if isinstance(layer, nn.Linear):
+            ops.append(lambda x, w=params[0].T.copy(), b=params[1]: x @ w + b)
+        elif isinstance(layer, nn.LayerNorm):
+            ops.append(lambda x, w=params[0], b=params[1], eps=layer.eps: layer_norm(x, w, b, eps))
+        else:
+            ops.append(np.tanh)
+
+    def forward(x: np.ndarray) -> np.ndarray:
+        for op in ops:
+            x = op(x)
+        return x
+
+    return forward
+
+
+class Critic(nn.Module):
+    """The state value V(s), one network (Table 2: one critic)."""
+
+    def __init__(self, obs_dim: int, hidden: int, layer_norm: bool):
+        super().__init__()
+        self.net = mlp(obs_dim, 1, hidden, layer_norm, out_std=1.0)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+# ---------------------------------------------------------------- the math of PPO
+def gaussian_log_prob(mean, log_std, action) -> torch.Tensor:
+    """log N(action; mean, exp(log_std)) summed over action dims (no tanh: the policy is unbounded)."""
+    z = (action - mean) * torch.exp(-log_std)
+    return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def gaussian_entropy(log_std) -> torch.Tensor:
+    return (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1)
+
+
+def gae(rewards, values, next_values, terminations, dones, gamma: float, lam: float):
+    """GAE-lambda (Schulman et al. 2015b) over a rollout of [T, N] tensors; returns (advantages, returns).
+
+    next_values = V(s'_t): V(s_{t+1}) inside an episode, V(true final observation) where the episode was
+    truncated, V(next observation) at the rollout's last step. delta_t = r_t + gamma (1 - term_t) V(s'_t) - V(s_t),
+    A_t = delta_t + gamma lam (1 - done_t) A_{t+1}: a termination does not bootstrap, a truncation does, and no
+    advantage flows across an episode end or past the rollout's cut. returns = A + V, the critic's target."""
+    deltas = rewards + gamma * (1.0 - terminations) * next_values - values
+    # the backward recursion runs in NumPy: thousands of tiny torch ops would cost more than the update
+    deltas_np = deltas.cpu().numpy()
+    decay = (gamma * lam * (1.0 - dones)).cpu().numpy()
+    advantages = np.zeros_like(deltas_np)
+    running = np.zeros_like(deltas_np[0])
+    for t in reversed(range(len(deltas_np))):
+        running = deltas_np[t] + decay[t] * running
+        advantages[t] = running
+    advantages = torch.as_tensor(advantages, device=rewards.device)
+    return advantages, advantages + values
+
+
+def ppo_policy_loss(newlogp, oldlogp, advantages, clip_coef: float, norm_adv: bool):
+    """Clipped surrogate (Schulman et al. 2017, eq. 7), advantages normalised per minibatch when norm_adv (Table 1).
+    Returns the loss and CleanRL's diagnostics old_approx_kl, approx_kl (k3 estimator) and clipfrac."""
+    if norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    logratio = newlogp - oldlogp
+    ratio = logratio.exp()
+    loss = torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
+    with torch.no_grad():
+        old_approx_kl = (-logratio).mean()
+        approx_kl = ((ratio - 1) - logratio).mean()
+        clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean()
+    return loss, old_approx_kl, approx_kl, clipfrac
+
+
+def value_loss(newvalues, oldvalues, returns, clip_coef: float, clip_vloss: bool) -> torch.Tensor:
+    """0.5 (V - R)^2; clip_vloss: 0.5 max((V - R)^2, (V_old + clip(V - V_old, +-clip_coef) - R)^2) (Table 1)."""
+    loss = (newvalues - returns) ** 2
+    if clip_vloss:
+        clipped = oldvalues + (newvalues - oldvalues).clamp(-clip_coef, clip_coef)
+        loss = torch.max(loss, (clipped - returns) ** 2)
+    return 0.5 * loss.mean()
+
+
+def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
+    var_y = target.var(unbiased=False).item()
+    return float("nan") if var_y == 0 else 1.0 - (target - predicted).var(unbiased=False).item() / var_y
+
+
+# ---------------------------------------------------------------- acting, collecting, evaluating
+def collect_rollout(envs, actor, obs_norm: ObsNormalizer, reward_norm: RewardNormalizer, next_obs: np.ndarray,
+                    steps_per_env: int, device):
+    """One rollout of [T, N, ...] tensors: obs (normalised), actions (the unclipped Gaussian samples), rewards
+    (normalised), next_obs (the normalised s'_t: the true final observation where an episode ended, normalised
+    with the statistics of the observation it replaces), terminations, dones. next_obs comes in and goes out
+    normalised. Also returns (return, length, env steps into the rollout) of every episode that ended, in raw
+    rewards. With SAME_STEP autoreset each stored transition is a real env step.
+    Only the mean network runs per step, as a NumPy snapshot, with the noise drawn up front; values and
+    log-probs of the whole batch are computed afterwards in one pass (the same numbers, far fewer calls)."""
+    n = envs.num_envs
+    obs_dim, act_dim = next_obs.shape[1], envs.single_action_space.shape[0]
+    D = {
+        "obs": np.zeros((steps_per_env, n, obs_dim), np.float32),
+        "actions": np.zeros((steps_per_env, n, act_dim), np.float32),
+        "rewards": np.zeros((steps_per_env, n), np.float32),
+        "next_obs": np.zeros((steps_per_env, n, obs_dim), np.float32),
+        "terminations": np.zeros((steps_per_env, n), np.float32),
+        "dones": np.zeros((steps_per_env, n), np.float32),
+    }
+    policy_mean = numpy_forward(actor.mean)
+    with torch.no_grad():
+        noise = (actor.log_std.exp() * torch.randn(steps_per_env, n, act_dim, device=device)).cpu().numpy()
+    episodes = []
+    for t in range(steps_per_env):
+        D["obs"][t] = next_obs
+        D["actions"][t] = action = policy_mean(next_obs) + noise[t]
+        raw_obs, reward, terminated, truncated, infos = envs.step(actor.env_action(action))
+        done = terminated | truncated
+        D["rewards"][t] = reward_norm(reward, done)
+        D["terminations"][t], D["dones"][t] = terminated, done
+        obs_norm.update(raw_obs)
+        D["next_obs"][t] = next_obs = obs_norm.normalize(raw_obs)
+        if "_final_obs" in infos:
+            for i in np.flatnonzero(infos["_final_obs"]):
+                D["next_obs"][t, i] = obs_norm.normalize(infos["final_obs"][i][None])[0]
+                episode = infos["final_info"]["episode"]
+                episodes.append((float(episode["r"][i]), int(episode["l"][i]), (t + 1) * n))
+    return {k: torch.as_tensor(v, device=device) for k, v in D.items()}, next_obs, episodes
+
+
+EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with training
+
+
+def evaluate(actor, obs_norm: ObsNormalizer, eval_env, episodes: int, seed: int) -> list:
+    """Deterministic evaluation, action = mean clipped to the Box, observations normalised with frozen statistics;
+    episode i starts from reset(seed=seed + 10000 + i)."""
+    policy_mean, returns = numpy_forward(actor.mean), []
+    for i in range(episodes):
+        obs, _ = eval_env.reset(seed=seed + EVAL_SEED_OFFSET + i)
+        done, total = False, 0.0
+        while not done:
+            action = actor.env_action(policy_mean(obs_norm.normalize(obs[None]))[0])
+            obs, reward, terminated, truncated, _ = eval_env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+def make_eval_env(args: Args, run_name: str) -> gym.Env:
+    if not args.capture_video:
+        return make_env(args.env_id)
+    env = make_env(args.env_id, render_mode="rgb_array")
+    return gym.wrappers.RecordVideo(env, f"videos/{run_name}", episode_trigger=lambda k: k % args.eval_episodes == 0)
+
+
+def load_checkpoint(path: str, device):
+    """Rebuilds the actor, the critic and the observation normaliser from a --save-model file."""
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except (OSError, RuntimeError) as e:
+        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r}: {e}")
+    saved = Args(**ckpt["args"])
+    env = make_env(saved.env_id)
+    obs_dim = env.observation_space.shape[0]
+    actor = Actor(obs_dim, env.action_space, saved.hidden_size, saved.layer_norm).to(device)
+    critic = Critic(obs_dim, saved.hidden_size, saved.layer_norm).to(device)
+    actor.load_state_dict(ckpt["actor"])
+    critic.load_state_dict(ckpt["critic"])
+    obs_norm = ObsNormalizer(obs_dim, enabled=saved.norm_obs)
+    obs_norm.load_state_dict(ckpt["obs_rms"])
+    env.close()
+    return actor, critic, obs_norm, saved, ckpt
+
+
+# ---------------------------------------------------------------- training
+def main(argv=None):
+    args = parse_args(argv)
+    check_args(args)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if args.eval_checkpoint:
+        actor, _, obs_norm, saved, _ = load_checkpoint(args.eval_checkpoint, device)
+        eval_env = make_env(saved.env_id)
+        returns = evaluate(actor, obs_norm, eval_env, args.eval_episodes, args.seed)
+        print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
+        return SimpleNamespace(eval_returns=returns, obs_norm=obs_norm)
+    return train(args, device)
+
+
+def train(args: Args, device):
+    run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+
+    envs = make_vector_env(args.env_id, args.num_envs)
+    eval_env = make_eval_env(args, run_name)
+    obs_dim = envs.single_observation_space.shape[0]
+    actor = Actor(obs_dim, envs.single_action_space, args.hidden_size, args.layer_norm).to(device)
+    critic = Critic(obs_dim, args.hidden_size, args.layer_norm).to(device)
+    params = [*actor.parameters(), *critic.parameters()]
+    fused = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    optimizer = optim.Adam(params, lr=args.learning_rate, eps=1e-5, **fused)
+    obs_norm = ObsNormalizer(obs_dim, enabled=args.norm_obs)
+    reward_norm = RewardNormalizer(args.num_envs, args.gamma, enabled=args.norm_reward)
+
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    steps_per_env = args.num_steps // args.num_envs
+    num_iterations = args.total_timesteps // args.num_steps
+    global_step, next_eval, eval_returns, eval_history = 0, args.eval_every, [], []
+    raw_obs, _ = envs.reset(seed=args.seed)
+    obs_norm.update(raw_obs)
+    next_obs = obs_norm.normalize(raw_obs)
+    start_time = time.time()
+    bar = tqdm(total=num_iterations * args.num_steps, disable=not args.progress_bar, unit="step")
+    last_return = float("nan")
+
+    for iteration in range(1, num_iterations + 1):
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
+
+        # ---- rollout with the current policy
+        t_rollout = time.time()
+        D, next_obs, episodes = collect_rollout(envs, actor, obs_norm, reward_norm, next_obs, steps_per_env, device)
+        for ep_return, ep_length, steps_in in episodes:
+            writer.add_scalar("charts/episodic_return", ep_return, global_step + steps_in)
+            writer.add_scalar("charts/episodic_length", ep_length, global_step + steps_in)
+            last_return = ep_return
+        global_step += args.num_steps
+        t_rollout = time.time() - t_rollout
+
+        # ---- old log-probs, values and GAE of the batch, in one pass each
+        # V(s'_t) is V(s_{t+1}) inside an episode; it is evaluated apart only where s'_t is not s_{t+1}
+        t0 = time.time()
+        cut = D["dones"].bool() & ~D["terminations"].bool()
+        cut[-1] = True
+        with torch.no_grad():
+            mean, log_std = actor(D["obs"])
+            D["logp"] = gaussian_log_prob(mean, log_std, D["actions"])
+            D["values"] = critic(D["obs"])
+            next_values = torch.cat([D["values"][1:], torch.zeros_like(D["values"][:1])])
+            next_values[cut] = critic(D["next_obs"][cut])
+            D["advantages"], D["returns"] = gae(D["rewards"], D["values"], next_values, D["terminations"],
+                                                D["dones"], args.gamma, args.gae_lambda)
+        flat = {k: v.reshape(args.num_steps, *v.shape[2:]) for k, v in D.items()}
+
+        # ---- K epochs of minibatch updates of the joint loss (CleanRL)
+        clipfracs = []
+        for epoch in range(args.update_epochs):
+            perm = torch.randperm(args.num_steps, device=device)
+            for start in range(0, args.num_steps, args.minibatch_size):
+                idx = perm[start : start + args.minibatch_size]
+                mb = {k: flat[k][idx] for k in ("obs", "actions", "logp", "values", "advantages", "returns")}
+                mean, log_std = actor(mb["obs"])
+                newlogp = gaussian_log_prob(mean, log_std, mb["actions"])
+                pg_loss, old_approx_kl, approx_kl, clipfrac = ppo_policy_loss(
+                    newlogp, mb["logp"], mb["advantages"], args.clip_coef, args.norm_adv)
+                v_loss = value_loss(critic(mb["obs"]), mb["values"], mb["returns"], args.clip_coef, args.clip_vloss)
+                entropy = gaussian_entropy(log_std).mean()
+                loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+                optimizer.step()
+                clipfracs.append(clipfrac)
+            if args.target_kl is not None and approx_kl.item() > args.target_kl:
+                break
+        t_update = time.time() - t0
+
+        # ---- logging (CleanRL keys), once per update so the hot loops never call .item()
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
+        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+        writer.add_scalar("losses/entropy", entropy.item(), global_step)
+        writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
+        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+        writer.add_scalar("losses/clipfrac", torch.stack(clipfracs).mean().item(), global_step)
+        writer.add_scalar("losses/explained_variance", explained_variance(flat["values"], flat["returns"]), global_step)
+        writer.add_scalar("time/rollout_s", t_rollout, global_step)
+        writer.add_scalar("time/update_s", t_update, global_step)
+        sps = int(global_step / (time.time() - start_time))
+        writer.add_scalar("charts/SPS", sps, global_step)
+
+        # ---- deterministic evaluation on a separate env
+        if global_step >= next_eval or iteration == num_iterations:
+            eval_returns = evaluate(actor, obs_norm, eval_env, args.eval_episodes, args.seed)
+            writer.add_scalar("eval/episodic_return", np.mean(eval_returns), global_step)
+            writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
+            eval_history.append((global_step, float(np.mean(eval_returns))))
+            while next_eval <= global_step:
+                next_eval += args.eval_every
+        bar.update(args.num_steps)
+        bar.set_postfix(SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}")
+    bar.close()
+
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        torch.save({"args": asdict(args), "actor": actor.state_dict(), "critic": critic.state_dict(),
+                    "obs_rms": obs_norm.state_dict(), "reward_rms": reward_norm.state_dict(),
+                    "global_step": global_step, "eval_return": float(np.mean(eval_returns))}, model_path)
+        print(f"model saved to {model_path}")
+    envs.close()
+    eval_env.close()
+    writer.close()
+    if args.track:
+        wandb.finish()
+    return SimpleNamespace(run_dir=f"runs/{run_name}", actor=actor, critic=critic, obs_norm=obs_norm,
+                           reward_norm=reward_norm, eval_returns=eval_returns, eval_history=eval_history,
+                           global_step=global_step, args=args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,444 @@
+"""Tests of ppo_continuous.py: the math (GAE, losses, normalisers), the data path (no reset transitions,
+truncations bootstrap from the true final observation), the presets and every Figure 1 flag, runs on MuJoCo
+and DM-Control, learning, determinism, bad input and save/load. Numbers in comments say why a threshold is
+where it is."""
+import math
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.wrappers.utils import RunningMeanStd as GymRunningMeanStd
+from torch.distributions import Normal
+
+import ppo_continuous as ppo
+from conftest import ROOT, read_scalars
+
+TINY = ["--num-steps", "200", "--total-timesteps", "400", "--update-epochs", "2",
+        "--eval-episodes", "1", "--eval-every", "200", "--no-progress-bar", "--no-cuda"]
+LOSS_KEYS = {"losses/value_loss", "losses/policy_loss", "losses/entropy", "losses/old_approx_kl", "losses/approx_kl",
+             "losses/clipfrac", "losses/explained_variance", "charts/learning_rate", "charts/SPS",
+             "eval/episodic_return", "time/rollout_s", "time/update_s"}
+
+
+def run(*flags):
+    """A tiny run; minibatches of 50 unless the flags choose them."""
+    minibatch = [] if {"--minibatch-size", "--num-minibatches"} & set(flags) else ["--minibatch-size", "50"]
+    return ppo.main([*TINY, *minibatch, *flags])
+
+
+def check_run(out, hidden: int, layer_norms: int) -> dict:
+    """The network shape a run built, and its scalars: every expected key, every value finite."""
+    modules = [*out.actor.modules(), *out.critic.modules()]
+    assert out.actor.mean[0].out_features == out.critic.net[0].out_features == hidden
+    assert sum(isinstance(m, torch.nn.LayerNorm) for m in modules) == layer_norms
+    scalars = read_scalars(out.run_dir)
+    assert LOSS_KEYS <= set(scalars)
+    # explained variance is NaN where the returns have no variance, as in CleanRL
+    assert all(math.isfinite(v) for tag in LOSS_KEYS - {"losses/explained_variance"} for _, v in scalars[tag])
+    return scalars
+
+
+def short_episodes(monkeypatch, steps=6):
+    """Every env gets a short time limit so that truncations happen often."""
+    real_make = gym.make
+    monkeypatch.setattr(gym, "make", lambda env_id, **kw: real_make(env_id, max_episode_steps=steps, **kw))
+
+
+# ---------------------------------------------------------------- 1. GAE and the losses
+def reference_gae(r, v, v_next, term, trunc, gamma, lam):
+    """Per-env loop over the lambda-return G_t in return form: G_t = r_t + gamma (1 - term_t) ((1 - lam) V(s'_t)
+    + lam G_{t+1}), with G_{t+1} = V(s'_t) where the episode ends or the rollout is cut."""
+    T, N = r.shape
+    adv = np.zeros((T, N))
+    for n in range(N):
+        G_next = None
+        for t in reversed(range(T)):
+            cut = term[t, n] or trunc[t, n] or t == T - 1
+            tail = v_next[t, n] if cut else G_next
+            G = r[t, n] + gamma * (1 - term[t, n]) * ((1 - lam) * v_next[t, n] + lam * tail)
+            adv[t, n] = G - v[t, n]
+            G_next = G
+    return adv
+
+
+def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_cut():
+    rng = np.random.default_rng(0)
+    T, N, gamma = 12, 2, 0.99
+    r, v, vn = (rng.normal(size=(T, N)) for _ in range(3))
+    term, trunc = np.zeros((T, N)), np.zeros((T, N))
+    term[3, 0], trunc[7, 0], trunc[2, 1], term[9, 1] = 1, 1, 1, 1
+    cut = (term + trunc) > 0
+    cut[-1] = True
+    vn = np.where(cut, vn, np.roll(v, -1, axis=0))  # inside an episode s'_t is s_{t+1}
+    as_t = lambda x: torch.tensor(x, dtype=torch.float64)
+    for lam in (0.0, 0.7, 0.95, 1.0):
+        adv, ret = ppo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, lam)
+        ref = reference_gae(r, v, vn, term, trunc, gamma, lam)
+        np.testing.assert_allclose(adv.numpy(), ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ret.numpy(), ref + v, rtol=1e-12, atol=1e-12)
+    adv, _ = ppo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, 1.0)
+    # a termination does not bootstrap, a truncation bootstraps from V(final obs), the cut from V(next obs)
+    assert adv[3, 0].item() == pytest.approx(r[3, 0] - v[3, 0])
+    assert adv[2, 1].item() == pytest.approx(r[2, 1] + gamma * vn[2, 1] - v[2, 1])
+    assert adv[-1, 1].item() == pytest.approx(r[-1, 1] + gamma * vn[-1, 1] - v[-1, 1])
+
+
+def test_gaussian_log_prob_and_entropy_match_torch_normal():
+    torch.manual_seed(0)
+    mean, log_std, action = torch.randn(50, 3), torch.randn(50, 3) * 0.5, torch.randn(50, 3) * 3
+    dist = Normal(mean, log_std.exp())
+    torch.testing.assert_close(ppo.gaussian_log_prob(mean, log_std, action), dist.log_prob(action).sum(-1))
+    torch.testing.assert_close(ppo.gaussian_entropy(log_std), dist.entropy().sum(-1))
+
+
+def test_policy_loss_clips_and_normalises_advantages_per_minibatch():
+    oldlogp = torch.zeros(4)
+    newlogp = torch.log(torch.tensor([1.5, 0.5, 1.1, 0.9]))
+    adv = torch.tensor([1.0, -1.0, 2.0, -2.0])
+    loss, _, approx_kl, clipfrac = ppo.ppo_policy_loss(newlogp, oldlogp, adv, 0.2, norm_adv=False)
+    # min(r A, clip(r) A) per sample: 1.2, -0.8 (0.5 clipped up), 2.2, -1.8
+    assert loss.item() == pytest.approx(-(1.2 - 0.8 + 2.2 - 1.8) / 4)
+    assert clipfrac.item() == 0.5 and approx_kl.item() > 0
+    normed, *_ = ppo.ppo_policy_loss(newlogp, oldlogp, adv * 10 + 3, 0.2, norm_adv=True)
+    reference, *_ = ppo.ppo_policy_loss(newlogp, oldlogp, (adv - adv.mean()) / adv.std(), 0.2, norm_adv=False)
+    assert normed.item() == pytest.approx(reference.item(), abs=1e-6)  # invariant to the advantages' scale and shift
+
+
+def test_value_loss_clips_around_the_old_values():
+    old, ret = torch.tensor([0.0, 0.0]), torch.tensor([1.0, -1.0])
+    new = torch.tensor([0.5, 0.5])
+    # sample 0 moves towards its target: the clipped value 0.2 is further, max takes (0.2 - 1)^2
+    # sample 1 moves away: the unclipped error (0.5 + 1)^2 is the larger one
+    assert ppo.value_loss(new, old, ret, 0.2, clip_vloss=True).item() == pytest.approx(0.5 * (0.64 + 2.25) / 2)
+    assert ppo.value_loss(new, old, ret, 0.2, clip_vloss=False).item() == pytest.approx(0.5 * (0.25 + 2.25) / 2)
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_numpy_snapshot_of_the_actor_computes_the_same_mean(layer_norm):
+    torch.manual_seed(0)
+    net = ppo.mlp(11, 3, 64, layer_norm, out_std=1.0)
+    for m in net:
+        if isinstance(m, torch.nn.LayerNorm):  # non-trivial affine parameters
+            torch.nn.init.normal_(m.weight)
+            torch.nn.init.normal_(m.bias)
+    x = np.random.default_rng(0).normal(size=(5, 11)).astype(np.float32)
+    ours = ppo.numpy_forward(net)(x)
+    assert ours.dtype == np.float32
+    np.testing.assert_allclose(ours, net(torch.from_numpy(x)).detach().numpy(), atol=1e-6)
+
+
+# ---------------------------------------------------------------- 2. normalisers
+def test_running_mean_std_matches_gymnasium_and_the_plain_moments():
+    rng = np.random.default_rng(1)
+    ours, theirs = ppo.RunningMeanStd((3,)), GymRunningMeanStd(shape=(3,))
+    batches = [rng.normal(2.0, 3.0, size=(k, 3)) for k in (1, 5, 1, 17)]
+    for batch in batches:
+        ours.update(batch)
+        theirs.update(batch)
+    np.testing.assert_allclose(ours.mean, theirs.mean, rtol=1e-12)
+    np.testing.assert_allclose(ours.var, theirs.var, rtol=1e-12)
+    np.testing.assert_allclose(ours.mean, np.concatenate(batches).mean(0), rtol=1e-4)
+    np.testing.assert_allclose(ours.var, np.concatenate(batches).var(0), rtol=1e-3)
+
+
+def test_obs_normaliser_normalises_clips_and_is_the_identity_when_disabled():
+    norm = ppo.ObsNormalizer(2)
+    data = np.array([[1.0, 100.0], [3.0, 300.0]], np.float32)
+    norm.update(data)
+    out = norm.normalize(np.array([[2.0, 1e6]], np.float32))
+    assert out.dtype == np.float32 and out[0, 0] == pytest.approx(0.0, abs=1e-3) and out[0, 1] == 10.0
+    off = ppo.ObsNormalizer(2, enabled=False)
+    off.update(data)
+    assert off.count == pytest.approx(1e-4) and off.normalize(data) is data
+
+
+def test_reward_normaliser_scales_by_the_std_of_the_discounted_return_restarted_at_episode_end():
+    rewards = np.array([[1.0, 2.0], [3.0, -1.0], [2.0, 0.5], [50.0, 1.0]])
+    dones = np.array([[False, False], [True, False], [False, True], [False, False]])
+    norm, gamma = ppo.RewardNormalizer(2, 0.9), 0.9
+    reference, returns, seen = [], np.zeros(2), []
+    for r, d in zip(rewards, dones):
+        returns = gamma * returns + r
+        seen.extend(returns)
+        reference.append(np.clip(r / np.sqrt(np.var(seen) + 1e-8), -10, 10))  # the count's 1e-4 prior is negligible
+        returns[d] = 0.0
+        np.testing.assert_allclose(norm(r, d), reference[-1], rtol=1e-3)
+    constant = ppo.RewardNormalizer(2, 0.9)
+    for _ in range(50):  # one-step episodes of reward 1: the return's variance goes to 0, 1 / std is clipped
+        scaled = constant(np.ones(2), np.ones(2, bool))
+    assert scaled.tolist() == [10.0, 10.0] and constant.returns.tolist() == [0.0, 0.0]
+    assert np.array_equal(ppo.RewardNormalizer(2, 0.9, enabled=False)(rewards[0], dones[0]), rewards[0])
+
+
+# ---------------------------------------------------------------- 3. no bogus transitions, the truncation bootstrap
+class Recorder(gym.Wrapper):
+    """Logs every real env step as (obs, action, reward, next_obs, terminated, truncated)."""
+
+    steps = []
+
+    def reset(self, **kw):
+        self.last_obs, info = self.env.reset(**kw)
+        return self.last_obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        Recorder.steps.append((self.last_obs.copy(), np.array(action), reward, obs.copy(), terminated, truncated))
+        self.last_obs = obs
+        return obs, reward, terminated, truncated, info
+
+
+class LoggingObsNormalizer(ppo.ObsNormalizer):
+    """Records each normalize() call: (input, mean, var, output)."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.calls = []
+
+    def normalize(self, obs):
+        out = super().normalize(obs)
+        self.calls.append((obs.copy(), self.mean.copy(), self.var.copy(), out.copy()))
+        return out
+
+
+def test_batch_holds_only_real_transitions_and_truncations_keep_the_final_observation(monkeypatch):
+    short_episodes(monkeypatch)
+    real_make_env = ppo.make_env
+    monkeypatch.setattr(ppo, "make_env", lambda env_id, render_mode=None: Recorder(real_make_env(env_id)))
+    Recorder.steps = []
+    envs = ppo.make_vector_env("InvertedPendulum-v5", 2)
+    torch.manual_seed(0)
+    actor = ppo.Actor(4, envs.single_action_space, 16, layer_norm=False)
+    with torch.no_grad():
+        actor.log_std.fill_(1.5)  # std 4.5: many sampled actions lie outside the Box [-3, 3]
+    obs_norm, reward_norm = ppo.ObsNormalizer(4, enabled=False), ppo.RewardNormalizer(2, 0.99, enabled=False)
+    next_obs, _ = envs.reset(seed=0)
+    batches = []
+    for _ in range(3):
+        D, next_obs, episodes = ppo.collect_rollout(envs, actor, obs_norm, reward_norm, next_obs, 100, "cpu")
+        batches.append({k: v.reshape(200, *v.shape[2:]) for k, v in D.items()})
+    flat = {k: torch.cat([b[k] for b in batches]) for k in batches[0]}
+
+    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in Recorder.steps}
+    assert len(Recorder.steps) == len(flat["obs"]) == 600  # the vector env took no step that was not stored
+    truncations = terminations = clipped = 0
+    for obs, act, rew, nxt, term, done in zip(*(flat[k] for k in ("obs", "actions", "rewards", "next_obs",
+                                                                  "terminations", "dones"))):
+        key = (obs.numpy().tobytes(), nxt.numpy().tobytes())
+        assert key in recorded, "a stored transition is not a real env step (reset observation as s')"
+        action, reward, terminated, truncated = recorded[key]
+        assert np.array_equal(np.clip(act.numpy(), -3, 3), action)  # the env got the clipped sample
+        clipped += not np.array_equal(act.numpy(), action)  # the batch kept the unclipped one
+        assert rew.item() == pytest.approx(reward) and term.item() == float(terminated)
+        assert done.item() == float(terminated or truncated)
+        truncations += truncated and not terminated
+        terminations += terminated
+    assert truncations >= 20 and terminations >= 20 and clipped >= 100, (truncations, terminations, clipped)
+    assert len(episodes) > 0 and all(length <= 6 for _, length, _ in episodes)
+
+
+def test_final_observation_is_normalised_with_the_statistics_of_the_observation_it_replaces(monkeypatch):
+    short_episodes(monkeypatch)
+    envs = ppo.make_vector_env("Hopper-v5", 2)
+    actor = ppo.Actor(11, envs.single_action_space, 16, layer_norm=False)
+    obs_norm = LoggingObsNormalizer(11)
+    raw, _ = envs.reset(seed=0)
+    obs_norm.update(raw)
+    D, _, _ = ppo.collect_rollout(envs, actor, obs_norm, ppo.RewardNormalizer(2, 0.99), obs_norm.normalize(raw),
+                                  30, "cpu")
+    batch_calls = [c for c in obs_norm.calls if len(c[0]) == 2]  # [0]: the reset, [t + 1]: step t
+    final_calls = [c for c in obs_norm.calls if len(c[0]) == 1]  # one per ended episode, in (t, env) order
+    ended = torch.nonzero(D["dones"]).tolist()
+    assert len(final_calls) == len(ended) >= 8 and len(batch_calls) == 31  # 30 steps of 6-step episodes, two envs
+    for (t, i), (_, mean, var, out) in zip(ended, final_calls):
+        _, step_mean, step_var, step_out = batch_calls[t + 1]
+        assert np.array_equal(mean, step_mean) and np.array_equal(var, step_var)  # the same statistics
+        assert np.array_equal(D["next_obs"][t, i].numpy(), out[0])  # s'_t is the normalised final observation
+        assert not np.array_equal(out[0], step_out[i])  # not the reset observation that replaced it
+        if t + 1 < 30:
+            assert np.array_equal(D["obs"][t + 1].numpy(), step_out)  # and that batch call was step t's
+
+
+def test_train_bootstraps_truncations_from_the_final_observation(in_tmp, monkeypatch):
+    short_episodes(monkeypatch, steps=10)
+    critics, rollouts, captured = [], [], []
+    real_critic, real_gae, real_collect = ppo.Critic, ppo.gae, ppo.collect_rollout
+
+    class SpyCritic(real_critic):
+        def __init__(self, *a):
+            super().__init__(*a)
+            critics.append(self)
+
+    def spy_gae(rewards, values, next_values, terminations, dones, gamma, lam):
+        D = rollouts[-1][0]
+        with torch.no_grad():  # the critic as GAE sees it, before this update changes it
+            captured.append((D, values, next_values, critics[0](D["obs"]), critics[0](D["next_obs"])))
+        return real_gae(rewards, values, next_values, terminations, dones, gamma, lam)
+
+    monkeypatch.setattr(ppo, "collect_rollout", lambda *a: rollouts.append(real_collect(*a)) or rollouts[-1])
+    monkeypatch.setattr(ppo, "Critic", SpyCritic)
+    monkeypatch.setattr(ppo, "gae", spy_gae)
+    run("--total-timesteps", "200")
+    ((D, values, next_values, v_obs, v_next_obs),) = captured
+    dones, terms = D["dones"].bool(), D["terminations"].bool()
+    truncated = dones & ~terms
+    assert truncated.sum() >= 5 and terms.sum() >= 1, (truncated.sum(), terms.sum())  # Hopper falls (termination) or hits the 10-step limit
+    torch.testing.assert_close(values, v_obs)
+    inside = ~dones[:-1]
+    assert torch.equal(next_values[:-1][inside], values[1:][inside])  # V(s'_t) = V(s_{t+1}) inside an episode
+    torch.testing.assert_close(next_values[truncated], v_next_obs[truncated])  # V(true final obs) at truncations
+    torch.testing.assert_close(next_values[-1], v_next_obs[-1])  # V(next obs) at the rollout's cut
+    assert not torch.allclose(next_values[:-1][truncated[:-1]], values[1:][truncated[:-1]])  # not V(reset obs)
+
+
+# ---------------------------------------------------------------- 4. presets and every Figure 1 flag
+@pytest.mark.parametrize("flags, expected", [
+    ([], dict(hidden_size=64, layer_norm=False, num_steps=2048, num_minibatches=32, minibatch_size=64)),
+    (["--config", "ours"], dict(hidden_size=256, layer_norm=True, num_steps=5000, num_minibatches=20, minibatch_size=250)),
+    (["--config", "ours", "--hidden-size", "64", "--no-layer-norm", "--num-steps", "1000"],
+     dict(hidden_size=64, layer_norm=False, num_steps=1000, num_minibatches=4, minibatch_size=250)),
+    (["--num-steps", "1000", "--config", "ours", "--num-minibatches", "10"],
+     dict(hidden_size=256, layer_norm=True, num_steps=1000, num_minibatches=10, minibatch_size=100)),
+    (["--minibatch-size", "128"], dict(hidden_size=64, num_steps=2048, num_minibatches=16, minibatch_size=128)),
+])
+def test_presets_and_explicit_flags_override_them(flags, expected):
+    args = ppo.parse_args(flags)
+    assert {k: getattr(args, k) for k in expected} == expected
+    assert (args.gae_lambda, args.learning_rate, args.norm_obs, args.norm_reward, args.norm_adv) == (0.95, 3e-4, True, True, True)
+
+
+FLAGS = {
+    "default": [],
+    "no-norm-obs": ["--no-norm-obs"],
+    "no-norm-reward": ["--no-norm-reward"],
+    "no-norm-adv": ["--no-norm-adv"],
+    "no-anneal-lr": ["--no-anneal-lr"],
+    "no-clip-vloss": ["--no-clip-vloss"],
+    "lambda-0.7": ["--gae-lambda", "0.7"],
+    "lambda-0": ["--gae-lambda", "0"],
+    "layer-norm": ["--layer-norm"],
+    "hidden-size": ["--hidden-size", "32"],
+    "num-steps": ["--num-steps", "100"],
+    "minibatch-size": ["--minibatch-size", "100"],
+    "num-minibatches": ["--num-minibatches", "8"],
+    "ent-coef": ["--ent-coef", "10"],
+}
+
+
+@pytest.mark.parametrize("name", FLAGS)
+def test_every_figure1_flag_changes_what_it_names(in_tmp, monkeypatch, name):
+    seen = {"lam": set(), "norm_adv": set(), "clip_vloss": set(), "minibatch": set()}  # what train() hands on
+    gae, policy_loss, value_loss = ppo.gae, ppo.ppo_policy_loss, ppo.value_loss
+    monkeypatch.setattr(ppo, "gae", lambda *a: seen["lam"].add(a[-1]) or gae(*a))
+    monkeypatch.setattr(ppo, "ppo_policy_loss", lambda *a: seen["norm_adv"].add(a[-1])
+                        or seen["minibatch"].add(len(a[0])) or policy_loss(*a))
+    monkeypatch.setattr(ppo, "value_loss", lambda *a: seen["clip_vloss"].add(a[-1]) or value_loss(*a))
+    out = run(*FLAGS[name])
+    assert seen == {"lam": {{"lambda-0.7": 0.7, "lambda-0": 0.0}.get(name, 0.95)}, "norm_adv": {name != "no-norm-adv"},
+                    "clip_vloss": {name != "no-clip-vloss"},
+                    "minibatch": {{"minibatch-size": 100, "num-minibatches": 25}.get(name, 50)}}
+    scalars = check_run(out, hidden=32 if name == "hidden-size" else 64, layer_norms=4 if name == "layer-norm" else 0)
+    assert [s for s, _ in scalars["losses/value_loss"]] == ([100, 200, 300, 400] if name == "num-steps" else [200, 400])
+    lrs = [v for _, v in scalars["charts/learning_rate"]]
+    assert lrs == pytest.approx([3e-4, 3e-4] if name == "no-anneal-lr" else [3e-4, 1.5e-4] if name != "num-steps"
+                                else [3e-4, 2.25e-4, 1.5e-4, 0.75e-4])
+    assert out.obs_norm.enabled == (name != "no-norm-obs") and out.reward_norm.enabled == (name != "no-norm-reward")
+    assert (out.obs_norm.count > 400) == (name != "no-norm-obs")  # 401 observations seen, or none
+    assert (out.reward_norm.count > 400) == (name != "no-norm-reward")
+    # 8 Adam steps at lr 3e-4, 8 at 1.5e-4: a dominant entropy bonus moves every log-std up by the full 0.0036
+    # (seen: 0.0036 x3); without it the policy gradient moves them by less, in mixed directions (seen: |x| <= 0.0028)
+    full_steps = torch.allclose(out.actor.log_std.detach(), torch.full((1, 3), 0.0036), atol=1e-4)
+    assert full_steps == (name == "ent-coef"), out.actor.log_std
+
+
+# ---------------------------------------------------------------- 5. both configs, on MuJoCo and DM-Control
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "dm_control/dog-stand-v0"])
+@pytest.mark.parametrize("config", ["cleanrl", "ours"])
+def test_both_configs_run_and_log(in_tmp, env_id, config):
+    out = run("--env-id", env_id, "--config", config)  # TINY's --num-steps and --minibatch-size override the preset
+    assert (out.args.num_steps, out.args.minibatch_size, out.args.num_minibatches) == (200, 50, 4)
+    scalars = check_run(out, *((256, 4) if config == "ours" else (64, 0)))
+    assert [s for s, _ in scalars["eval/episodic_return"]] == [200, 400]
+    if env_id == "Hopper-v5":  # a random Hopper falls within dozens of steps; a dog episode lasts 1000
+        steps = [step for step, _ in scalars["charts/episodic_return"]]
+        assert len(steps) > 5 and steps == sorted(steps) and 0 < steps[0] and steps[-1] <= 400
+    else:
+        assert out.obs_norm.mean.shape == (223,) and out.actor.log_std.shape == (1, 38)
+
+
+# ---------------------------------------------------------------- 6. learning
+def test_learns_inverted_pendulum(in_tmp):
+    """Seeded short run: the deterministic policy must balance for 900+ of 1000 steps at the end (seen: 1000 from
+    12k steps on, for seeds 1, 2 and 3; random policy: ~5 steps; the same run with a sign-flipped surrogate
+    stays at 2, checked by hand, see README)."""
+    out = ppo.main(["--env-id", "InvertedPendulum-v5", "--num-steps", "1000", "--minibatch-size", "100",
+                    "--total-timesteps", "20000", "--eval-every", "4000", "--eval-episodes", "3",
+                    "--no-progress-bar", "--no-cuda"])
+    assert out.eval_history[-1][1] >= 900, out.eval_history
+
+
+# ---------------------------------------------------------------- 7. determinism
+def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
+    runs = []
+    for k in range(2):
+        (tmp_path / str(k)).mkdir()
+        monkeypatch.chdir(tmp_path / str(k))
+        runs.append(read_scalars(tmp_path / str(k) / run("--seed", "3", "--total-timesteps", "600").run_dir))
+    timing = lambda tag: tag == "charts/SPS" or tag.startswith("time/")
+    a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
+    assert a.keys() == b.keys() and len(a) > 10
+    assert a == b
+
+
+# ---------------------------------------------------------------- 8. bad input
+@pytest.mark.parametrize("flags, message", [
+    (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
+    (["--env-id", "CartPole-v1"], "Discrete action space"),
+    (["--num-minibatches", "30"], "--num-steps 2048 is not --num-minibatches 30 minibatches of --minibatch-size 68"),
+    (["--minibatch-size", "64", "--num-minibatches", "4"], "is not --num-minibatches 4 minibatches"),
+    (["--gae-lambda", "1.5"], "--gae-lambda must lie in [0, 1]"),
+    (["--num-minibatches", "0"], "--minibatch-size, --num-minibatches and --num-envs must be positive"),
+])
+def test_bad_input_gives_one_clear_error_line(flags, message):
+    proc = subprocess.run([sys.executable, str(ROOT / "ppo_continuous.py"), *flags, "--total-timesteps", "10000"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and message in errors[0], proc.stderr
+
+
+# ---------------------------------------------------------------- 9. save, reload, evaluate with frozen normalisers
+def test_saved_model_restores_the_normaliser_and_reproduces_the_deterministic_eval_return(in_tmp, monkeypatch):
+    out = run("--save-model", "--eval-episodes", "3", "--seed", "7")
+    path = f"{out.run_dir}/ppo_continuous.cleanrl_model"
+    updates = []
+    monkeypatch.setattr(ppo.ObsNormalizer, "update", lambda self, obs: updates.append(obs))
+    reloaded = ppo.main(["--eval-checkpoint", path, "--eval-episodes", "3", "--seed", "7", "--no-cuda"])
+    assert reloaded.eval_returns == out.eval_returns
+    assert updates == []  # evaluation never touches the statistics
+    saved = out.obs_norm.state_dict()
+    restored = reloaded.obs_norm.state_dict()
+    assert restored["count"] == saved["count"] > 400  # the training statistics, restored (401 observations)
+    assert np.array_equal(restored["mean"], saved["mean"]) and np.array_equal(restored["var"], saved["var"])
+    assert torch.load(path, weights_only=False)["eval_return"] == pytest.approx(np.mean(out.eval_returns))
+    # without the statistics the same weights act differently: the normaliser is part of the model
+    actor, _, _, saved_args, _ = ppo.load_checkpoint(path, "cpu")
+    fresh = ppo.evaluate(actor, ppo.ObsNormalizer(11), ppo.make_env(saved_args.env_id), 3, 7)
+    assert fresh != out.eval_returns
+
+
+# ---------------------------------------------------------------- video and wandb
+def test_capture_video_writes_mp4(in_tmp):
+    run("--capture-video", "--env-id", "InvertedPendulum-v5")  # its untrained policy falls within ~40 frames
+    videos = list((in_tmp / "videos").rglob("*.mp4"))
+    assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)  # one per evaluation
+
+
+def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
+    run("--track", "--env-id", "InvertedPendulum-v5")
+    (wandb_run,) = (in_tmp / "wandb").glob("offline-run-*")
+    (log,) = wandb_run.glob("*.wandb")
+    assert b"eval/episodic_return" in log.read_bytes()
