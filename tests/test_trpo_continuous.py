@@ -1,0 +1,395 @@
+"""Tests of trpo_continuous.py: conjugate gradient, the Fisher-vector product against explicit matrices, one trust-region
+step (KL bound, improvement, rejection), GAE and the data path (no reset transitions, truncations bootstrap from the
+true final observation), the normaliser, runs on MuJoCo and DM-Control, learning, determinism, bad input and save/load.
+Numbers in comments say why a threshold is where it is."""
+import copy
+import math
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch.distributions import Normal, kl_divergence
+from torch.nn.utils import parameters_to_vector
+
+import trpo_continuous as trpo
+from conftest import ROOT, read_scalars
+
+TINY = ["--num-steps", "256", "--minibatch-size", "64", "--total-timesteps", "512", "--vf-epochs", "2",
+        "--eval-episodes", "1", "--eval-every", "256", "--hidden-size", "16", "--no-progress-bar", "--no-cuda"]
+LOSS_KEYS = {"losses/kl", "losses/surrogate_improvement", "losses/line_search_steps", "losses/line_search_accepted",
+             "losses/value_loss", "losses/policy_objective", "losses/std", "charts/SPS", "eval/episodic_return"}
+
+
+def run(*flags):
+    return trpo.main([*TINY, *flags])
+
+
+def box(dim):
+    return gym.spaces.Box(-np.ones(dim, np.float32), np.ones(dim, np.float32))
+
+
+def fixed_batch(seed=0, n=1024, obs_dim=3, act_dim=2, hidden=16):
+    """A tiny actor and one batch sampled from it; the advantage rewards actions near 0.5, so a better policy exists."""
+    torch.manual_seed(seed)
+    actor = trpo.Actor(obs_dim, box(act_dim), hidden)
+    obs = torch.randn(n, obs_dim)
+    with torch.no_grad():
+        u = actor.sample(obs)
+        logp = trpo.gaussian_log_prob(*actor(obs), u)
+    adv = -(u - 0.5).pow(2).sum(-1)
+    return actor, obs, u, logp, (adv - adv.mean()) / adv.std()
+
+
+def step(actor, obs, u, logp, adv, max_kl=0.01, damping=0.1):
+    return trpo.trpo_step(actor, obs, u, logp, adv, max_kl, damping, cg_iters=15, line_search_steps=10,
+                          line_search_shrink=0.8)
+
+
+def policy_stats(actor, old_actor, obs, u, logp, adv):
+    """(KL(new || old) by torch.distributions, surrogate of eq. 3 by hand) of actor vs the copy made before the step."""
+    with torch.no_grad():
+        (m1, s1), (m0, s0) = actor(obs), old_actor(obs)
+        kl = kl_divergence(Normal(m1, s1.exp()), Normal(m0, s0.exp())).sum(-1).mean()
+        ratio = (Normal(m1, s1.exp()).log_prob(u).sum(-1) - logp).exp()
+    return kl.item(), (ratio * adv).mean().item()
+
+
+# ---------------------------------------------------------------- 1. conjugate gradient and the Fisher-vector product
+def test_conjugate_gradient_solves_a_random_spd_system():
+    g = torch.Generator().manual_seed(0)
+    M = torch.randn(30, 30, generator=g, dtype=torch.float64)
+    A, b = M @ M.T + 0.1 * torch.eye(30, dtype=torch.float64), torch.randn(30, generator=g, dtype=torch.float64)
+    exact = torch.linalg.solve(A, b)
+    x = trpo.conjugate_gradient(lambda v: A @ v, b, iters=200, tol=1e-20)
+    assert (A @ x - b).norm() / b.norm() < 1e-8
+    torch.testing.assert_close(x, exact, rtol=1e-6, atol=1e-8)
+    # CG minimises the A-norm of the error over growing Krylov spaces: it can only shrink with more iterations
+    errors = [((x_k - exact) @ A @ (x_k - exact)).item()
+              for x_k in (trpo.conjugate_gradient(lambda v: A @ v, b, iters=k, tol=0.0) for k in range(1, 16))]
+    assert all(later <= earlier * (1 + 1e-9) for earlier, later in zip(errors, errors[1:]))
+    assert errors[-1] < 0.2 * errors[0]
+    assert torch.equal(trpo.conjugate_gradient(lambda v: A @ v, torch.zeros(30, dtype=torch.float64), 15), torch.zeros(30, dtype=torch.float64))
+
+
+def test_mean_kl_matches_torch_distributions():
+    torch.manual_seed(0)
+    pm, pl, qm, ql = torch.randn(4, 7, 3).unbind(0)
+    expected = kl_divergence(Normal(pm, pl.exp()), Normal(qm, ql.exp())).sum(-1).mean()
+    torch.testing.assert_close(trpo.mean_kl(pm, pl, qm, ql), expected)
+    assert trpo.mean_kl(pm, pl, pm, pl).item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_fisher_vector_product_equals_the_explicit_kl_hessian_and_the_gaussian_fisher():
+    torch.manual_seed(0)
+    actor = trpo.Actor(3, box(2), 4, log_std_init=-0.3).double()
+    with torch.no_grad():
+        actor.log_std.copy_(torch.tensor([-0.3, 0.2]))
+    obs = torch.randn(40, 3, dtype=torch.float64)
+    names, shapes = zip(*((n, p.shape) for n, p in actor.named_parameters()))
+    theta0 = parameters_to_vector(actor.parameters()).detach()
+
+    def policy_at(theta):
+        params = dict(zip(names, (t.reshape(s) for t, s in zip(theta.split([math.prod(s) for s in shapes]), shapes))))
+        return torch.func.functional_call(actor, params, (obs,))
+
+    m0, s0 = (t.detach() for t in policy_at(theta0))
+    hessian = torch.autograd.functional.hessian(lambda th: trpo.mean_kl(*policy_at(th), m0, s0), theta0)
+    # the Fisher matrix of a diagonal Gaussian: E_s[J_mu^T diag(1 / sigma^2) J_mu + 2 J_logstd^T J_logstd]
+    J_mean = torch.autograd.functional.jacobian(lambda th: policy_at(th)[0], theta0)
+    J_log_std = torch.autograd.functional.jacobian(lambda th: policy_at(th)[1], theta0)
+    fisher = (torch.einsum("bap,ba,baq->pq", J_mean, (-2 * s0).exp(), J_mean)
+              + 2 * torch.einsum("bap,baq->pq", J_log_std, J_log_std)) / len(obs)
+    torch.testing.assert_close(hessian, fisher)
+    assert hessian.abs().max() > 0.05  # not a trivially zero matrix
+
+    Fvp = trpo.fisher_vector_product(actor, obs, damping=0.1)
+    P = len(theta0)
+    explicit = hessian + 0.1 * torch.eye(P, dtype=torch.float64)
+    vs = torch.randn(5, P, dtype=torch.float64)
+    torch.testing.assert_close(torch.stack([Fvp(v) for v in vs]), vs @ explicit.T, rtol=1e-10, atol=1e-12)
+
+
+# ---------------------------------------------------------------- 2. one trust-region step
+def test_one_update_stays_in_the_trust_region_and_improves_the_surrogate():
+    actor, obs, u, logp, adv = fixed_batch()
+    old_actor, before = copy.deepcopy(actor), parameters_to_vector(actor.parameters()).clone()
+    _, surr_before = policy_stats(actor, old_actor, obs, u, logp, adv)
+    info = step(actor, obs, u, logp, adv)
+    kl, surr_after = policy_stats(actor, old_actor, obs, u, logp, adv)
+    assert info["accepted"] and 1 <= info["steps"] <= 10
+    assert not torch.equal(parameters_to_vector(actor.parameters()), before)
+    assert 1e-4 < kl <= 0.01 * (1 + 1e-4) and kl == pytest.approx(info["kl"], rel=1e-3)
+    assert surr_after > surr_before and surr_after - surr_before == pytest.approx(info["improvement"], rel=1e-3)
+
+
+def test_the_full_step_reaches_the_kl_bound_of_the_quadratic_model():
+    # with almost no damping the full step sqrt(2 delta / x^T F x) x has KL = delta up to third-order terms, which
+    # vanish as delta -> 0 (in float64); a step off by sqrt(2) would give KL 2 delta, a missing sqrt far less
+    for seed in range(3):
+        actor, obs, u, logp, adv = (t.double() for t in fixed_batch(seed))
+        info = step(actor, obs, u, logp, adv, max_kl=1e-6, damping=1e-8)
+        assert info["accepted"] and info["steps"] <= 2
+        assert info["full_step_kl"] == pytest.approx(1e-6, rel=5e-3)
+
+
+def test_a_tiny_delta_rejects_and_leaves_the_parameters_bit_identical():
+    actor, obs, u, logp, adv = fixed_batch()
+    before = [p.detach().clone() for p in actor.parameters()]
+    info = step(actor, obs, u, logp, adv, max_kl=1e-30)  # a step below float32 resolution cannot improve strictly
+    assert not info["accepted"] and info["steps"] == 10 and info["kl"] == 0.0 and info["improvement"] == 0.0
+    assert all(torch.equal(p, q) for p, q in zip(actor.parameters(), before))
+    info = step(actor, obs, u, logp, torch.zeros_like(adv))  # g = 0: nothing to step along, and no NaN
+    assert not info["accepted"] and info["steps"] == 0
+    assert all(torch.equal(p, q) for p, q in zip(actor.parameters(), before))
+
+
+def test_the_line_search_backtracks_on_either_criterion():
+    # far from the quadratic model's range the full step can break the KL bound (delta = 2) or, inside it, lower
+    # the surrogate (delta = 10): both times it is shrunk until KL <= delta and the surrogate improves
+    for hidden, max_kl, kl_too_large in ((16, 2.0, True), (32, 10.0, False)):
+        actor, obs, u, logp, adv = fixed_batch(hidden=hidden)
+        old_actor = copy.deepcopy(actor)
+        _, surr_before = policy_stats(actor, old_actor, obs, u, logp, adv)
+        info = step(actor, obs, u, logp, adv, max_kl=max_kl, damping=1e-3)
+        kl, surr_after = policy_stats(actor, old_actor, obs, u, logp, adv)
+        assert (info["full_step_kl"] > max_kl) == kl_too_large
+        assert info["accepted"] and info["steps"] == 2
+        assert kl <= max_kl * (1 + 1e-4) and surr_after > surr_before
+
+
+# ---------------------------------------------------------------- 3. GAE, the data path, the normaliser
+def reference_gae(r, v, v_next, term, trunc, gamma, lam):
+    """Per-env loop over the lambda-return G_t = r_t + gamma (1 - term_t) ((1 - lam) V(s'_t) + lam G_{t+1}),
+    with G_{t+1} replaced by V(s'_t) where the episode or the rollout is cut."""
+    T, N = r.shape
+    adv = np.zeros((T, N))
+    for n in range(N):
+        G_next = None
+        for t in reversed(range(T)):
+            cut = term[t, n] or trunc[t, n] or t == T - 1
+            tail = v_next[t, n] if cut else (1 - lam) * v_next[t, n] + lam * G_next
+            G = r[t, n] + gamma * (1 - term[t, n]) * tail
+            adv[t, n] = G - v[t, n]
+            G_next = G
+    return adv
+
+
+def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_cut():
+    rng = np.random.default_rng(0)
+    T, N, gamma = 12, 2, 0.99
+    r, v, vn = (rng.normal(size=(T, N)) for _ in range(3))
+    term, trunc = np.zeros((T, N)), np.zeros((T, N))
+    term[3, 0], trunc[7, 0], trunc[2, 1], term[9, 1] = 1, 1, 1, 1
+    cut = (term + trunc) > 0
+    cut[-1] = True
+    vn = np.where(cut, vn, np.roll(v, -1, axis=0))  # inside an episode s'_t is s_{t+1}
+    as_t = lambda x: torch.tensor(x, dtype=torch.float64)
+    for lam in (0.0, 0.5, 0.95, 1.0):
+        ours = trpo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, lam)
+        np.testing.assert_allclose(ours.numpy(), reference_gae(r, v, vn, term, trunc, gamma, lam), rtol=1e-12, atol=1e-12)
+    # the truncation at t = 7 bootstraps from V(s'_7); at lam = 0 that is the whole advantage there
+    ours = trpo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, 0.0)
+    assert ours[7, 0].item() == pytest.approx(r[7, 0] + gamma * vn[7, 0] - v[7, 0])
+    assert ours[3, 0].item() == pytest.approx(r[3, 0] - v[3, 0])  # termination: no bootstrap
+
+
+class Recorder(gym.Wrapper):
+    """Logs every real env step as (obs, action, reward, next_obs, terminated, truncated)."""
+
+    steps = []
+
+    def reset(self, **kw):
+        self.last_obs, info = self.env.reset(**kw)
+        return self.last_obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        Recorder.steps.append((self.last_obs.copy(), np.array(action), reward, obs.copy(), terminated, truncated))
+        self.last_obs = obs
+        return obs, reward, terminated, truncated, info
+
+
+def test_rollouts_hold_only_real_transitions_and_truncations_bootstrap_from_the_final_observation(monkeypatch):
+    real_make, real_make_env = gym.make, trpo.make_env
+    # a short time limit so that both truncations and (random-policy) terminations happen often
+    monkeypatch.setattr(gym, "make", lambda env_id, **kw: real_make(env_id, max_episode_steps=6, **kw))
+    monkeypatch.setattr(trpo, "make_env", lambda env_id, render_mode=None: Recorder(real_make_env(env_id)))
+    Recorder.steps = []
+    envs = trpo.make_vector_env("InvertedPendulum-v5", 2)
+    torch.manual_seed(0)
+    actor, critic = trpo.Actor(4, envs.single_action_space, 16), trpo.Critic(4, 16)
+    identity = trpo.Normalizer(4, 2, 0.99, norm_obs=False, norm_reward=False)  # stored data = raw env data
+    raw, _ = envs.reset(seed=0)
+    next_obs = identity.observation(raw, update=True)
+    rollouts = []
+    for _ in range(3):
+        D, next_obs, episodes = trpo.collect_rollout(envs, actor, identity, next_obs, 100, "cpu")
+        rollouts.append(D)
+
+    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in Recorder.steps}
+    assert len(Recorder.steps) == 600  # the vector env took no step that was not stored
+    truncations = terminations = 0
+    for D in rollouts:
+        for obs, u, rew, nxt, term, done in zip(*(D[k].reshape(200, -1) for k in
+                                                  ("obs", "u", "rewards", "next_obs", "terminations", "dones"))):
+            key = (obs.numpy().tobytes(), nxt.numpy().tobytes())
+            assert key in recorded, "a stored transition is not a real env step (reset observation as s')"
+            action, reward, terminated, truncated = recorded[key]
+            assert np.allclose(actor.env_action(u).numpy(), action) and np.abs(action).max() <= 3.0
+            assert rew.item() == pytest.approx(reward) and term.item() == float(terminated)
+            assert done.item() == float(terminated or truncated)
+            truncations += truncated and not terminated
+            terminations += terminated
+        # V(s'_t) for every non-terminal step is the critic at the stored true next observation
+        with torch.no_grad():
+            mean, log_std = actor(D["obs"])
+            torch.testing.assert_close(D["logp"], Normal(mean, log_std.exp()).log_prob(D["u"]).sum(-1))
+            values, next_values = trpo.bootstrap_values(critic, D["obs"], D["next_obs"], D["terminations"], D["dones"])
+            live = D["terminations"] == 0
+            torch.testing.assert_close(next_values[live], critic(D["next_obs"])[live])
+            torch.testing.assert_close(values, critic(D["obs"]))
+        truncated_steps = (D["dones"][:-1] == 1) & live[:-1]
+        assert not torch.isclose(D["next_obs"][:-1], D["obs"][1:]).all(-1)[truncated_steps].any()  # final != reset obs
+    assert truncations >= 20 and terminations >= 20, (truncations, terminations)
+    assert len(episodes) > 0 and all(length <= 6 for _, length, _ in episodes)
+
+
+def test_normalizer_tracks_running_statistics_clips_and_freezes():
+    rng = np.random.default_rng(0)
+    norm = trpo.Normalizer(2, 3, gamma=0.9)
+    batches = [rng.normal([5.0, -2.0], [3.0, 0.5], size=(3, 2)) for _ in range(40)]
+    for x in batches:
+        out = norm.observation(x, update=True)
+    seen = np.concatenate(batches)
+    np.testing.assert_allclose(norm.obs_rms.mean, seen.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(norm.obs_rms.var, seen.var(0), rtol=1e-4)
+    np.testing.assert_allclose(out, (x - seen.mean(0)) / np.sqrt(seen.var(0)), rtol=1e-3)
+    assert out.dtype == np.float32
+    frozen = copy.deepcopy(norm.state_dict())
+    assert norm.observation(np.array([1e6, -1e6]), update=False).tolist() == [10.0, -10.0]
+    assert all(np.array_equal(frozen[k], v) for k, v in norm.state_dict().items())  # update=False changed nothing
+
+    # rewards: r / std of the discounted return R = gamma R + r over all envs and steps so far, R reset when done
+    rewards, dones = rng.normal(1.0, 2.0, size=(30, 3)), rng.random((30, 3)) < 0.2
+    R, history, expected, ours = np.zeros(3), [], [], []
+    for r, d in zip(rewards, dones):
+        R = 0.9 * R + r
+        history.append(R.copy())
+        expected.append(np.clip(r / np.std(np.concatenate(history)), -10, 10))
+        R[d] = 0.0
+        ours.append(norm.reward(r, d))
+    np.testing.assert_allclose(np.array(ours), np.array(expected), rtol=1e-3)
+
+    restored = trpo.Normalizer(2, 3, gamma=0.9)
+    restored.load_state_dict(norm.state_dict())
+    x = rng.normal(size=(3, 2))
+    assert np.array_equal(restored.observation(x, update=False), norm.observation(x, update=False))
+
+
+# ---------------------------------------------------------------- 4. runs on MuJoCo and DM-Control
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "dm_control/dog-stand-v0"])
+def test_tiny_runs_log_every_scalar(in_tmp, env_id):
+    out = run("--env-id", env_id)
+    scalars = read_scalars(out.run_dir)
+    assert LOSS_KEYS <= set(scalars)
+    assert [s for s, _ in scalars["losses/kl"]] == [256, 512]
+    assert [s for s, _ in scalars["eval/episodic_return"]] == [256, 512]
+    assert all(math.isfinite(v) for tag in LOSS_KEYS for _, v in scalars[tag])
+    assert all(0 <= v <= 0.01 * (1 + 1e-4) for _, v in scalars["losses/kl"])
+    assert all(v in range(0, 11) for _, v in scalars["losses/line_search_steps"])
+    assert all(v > 0 for _, v in scalars["losses/value_loss"])
+    assert out.normalizer.obs_rms.count > 512  # the observations went through the running statistics
+    if env_id == "Hopper-v5":
+        steps = [step for step, _ in scalars["charts/episodic_return"]]  # random Hopper falls within dozens of steps
+        assert len(steps) > 5 and steps == sorted(steps) and 0 < steps[0] and steps[-1] <= 512
+
+
+def test_normalisation_flags_switch_the_normaliser_off(in_tmp):
+    out = run("--no-norm-obs", "--no-norm-reward", "--no-norm-adv")
+    assert out.normalizer.obs_rms.count == out.normalizer.ret_rms.count == 1e-4  # never updated
+    assert all(math.isfinite(v) for _, v in read_scalars(out.run_dir)["losses/value_loss"])
+    x = np.array([[100.0] * 11])
+    assert np.array_equal(out.normalizer.observation(x, update=True), x.astype(np.float32))
+
+
+def test_a_rejected_step_leaves_the_policy_unchanged_and_is_logged(in_tmp):
+    out = run("--target-kl", "1e-30", "--seed", "4")
+    scalars = read_scalars(out.run_dir)
+    assert [v for _, v in scalars["losses/line_search_accepted"]] == [0.0, 0.0]
+    assert [v for _, v in scalars["losses/rejected_updates"]] == [1.0, 2.0]
+    assert [v for _, v in scalars["losses/kl"]] == [0.0, 0.0]
+    torch.manual_seed(4)  # the actor is the first thing train() draws from torch's RNG
+    initial = trpo.Actor(out.actor.mean[0].in_features, gym.make("Hopper-v5").action_space, 16)
+    assert all(torch.equal(p, q) for p, q in zip(out.actor.parameters(), initial.parameters()))
+
+
+# ---------------------------------------------------------------- 5. learning
+def test_learns_inverted_pendulum(in_tmp):
+    """Seeded short run: the deterministic policy must balance for 900+ of 1000 steps (random policy: ~5 steps; with a
+    sign-flipped surrogate the same run stays far below, checked by hand, see README)."""
+    out = trpo.main(["--env-id", "InvertedPendulum-v5", "--num-steps", "1024", "--total-timesteps", "16384",
+                     "--eval-every", "2048", "--eval-episodes", "5", "--no-progress-bar", "--no-cuda"])
+    assert max(ret for _, ret in out.eval_history) >= 900
+
+
+# ---------------------------------------------------------------- 6. determinism
+def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
+    runs = []
+    for k in range(2):
+        (tmp_path / str(k)).mkdir()
+        monkeypatch.chdir(tmp_path / str(k))
+        runs.append(read_scalars(tmp_path / str(k) / run("--seed", "3").run_dir))
+    timing = lambda tag: tag == "charts/SPS" or tag.startswith("time/")
+    a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
+    assert a.keys() == b.keys() and len(a) > 10
+    assert a == b
+
+
+# ---------------------------------------------------------------- 7. bad input
+@pytest.mark.parametrize("flags, message", [
+    (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
+    (["--env-id", "CartPole-v1"], "Discrete action space"),
+    (["--num-steps", "2000"], "not divisible into minibatches"),
+    (["--target-kl", "0"], "--target-kl must be positive"),
+    (["--line-search-shrink", "1.5"], "--line-search-shrink must lie in (0, 1)"),
+])
+def test_bad_input_gives_one_clear_error_line(flags, message):
+    proc = subprocess.run([sys.executable, str(ROOT / "trpo_continuous.py"), *flags, "--total-timesteps", "10000"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and message in errors[0], proc.stderr
+
+
+# ---------------------------------------------------------------- 8. save, reload, evaluate
+def test_saved_model_reproduces_the_deterministic_eval_return_with_frozen_normaliser(in_tmp):
+    out = run("--save-model", "--eval-episodes", "3", "--seed", "7")
+    path = f"{out.run_dir}/trpo_continuous.cleanrl_model"
+    saved = torch.load(path, weights_only=False)
+    assert saved["eval_return"] == pytest.approx(np.mean(out.eval_returns))
+    assert all(np.array_equal(saved["normalizer"][k], v) for k, v in out.normalizer.state_dict().items())
+    reloaded = trpo.main(["--eval-checkpoint", path, "--eval-episodes", "3", "--seed", "7", "--no-cuda"])
+    assert reloaded.eval_returns == out.eval_returns
+    # evaluation used the saved statistics and left them as they were
+    assert all(np.array_equal(saved["normalizer"][k], v) for k, v in reloaded.normalizer.state_dict().items())
+    identity = trpo.Normalizer(11, 2, 0.99, norm_obs=False)
+    unnormalised = trpo.evaluate(out.actor, identity, trpo.make_env("Hopper-v5"), 3, 7, "cpu")
+    assert unnormalised != out.eval_returns  # so the statistics matter to the reproduced return
+
+
+# ---------------------------------------------------------------- video and wandb
+def test_capture_video_writes_mp4(in_tmp):
+    run("--capture-video")
+    videos = list((in_tmp / "videos").rglob("*.mp4"))
+    assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)  # one per evaluation
+
+
+def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
+    run("--track")
+    (wandb_run,) = (in_tmp / "wandb").glob("offline-run-*")
+    (log,) = wandb_run.glob("*.wandb")
+    assert b"eval/episodic_return" in log.read_bytes() and b"losses/surrogate_improvement" in log.read_bytes()

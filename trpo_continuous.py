@@ -1,0 +1,613 @@
+# TRPO for continuous control: the trust-region baseline of "Revisiting Proximal Policy Optimization" (§2.3, eqs. 3-4),
+# after Schulman et al. 2015 and sb3-contrib's TRPO (sb3_contrib/trpo/trpo.py) with rl-baselines3-zoo's MuJoCo settings.
+# CleanRL-style single file: it shares no code with the other scripts. Usage, flags and what is logged: README.md.
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass
+from types import SimpleNamespace
+from typing import Callable, Optional
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for --capture-video
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.nn.utils import parameters_to_vector, vector_to_parameters
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda will be used when it is available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "ppo-plus"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to record videos of the first evaluation episode of each evaluation (in `videos/{run_name}`)"""
+    save_model: bool = False
+    """whether to save actor, critic and normaliser statistics to `runs/{run_name}/{exp_name}.cleanrl_model`"""
+    eval_checkpoint: Optional[str] = None
+    """path of a saved model: evaluate it deterministically (normaliser frozen) for --eval-episodes episodes and exit"""
+    progress_bar: bool = True
+    """whether to show a progress bar with step, SPS and the last return"""
+
+    # Algorithm specific arguments (defaults: rl-baselines3-zoo's trpo.yml for MuJoCo, except where noted)
+    env_id: str = "Hopper-v5"
+    """the id of the environment (MuJoCo-v5, or DM-Control as `dm_control/dog-stand-v0`)"""
+    total_timesteps: int = 1000000
+    """total timesteps of the experiments"""
+    num_envs: int = 2
+    """the number of parallel game environments (zoo: n_envs 2)"""
+    num_steps: int = 2048
+    """env steps per update, summed over all envs (zoo: n_steps 1024 per env x 2 envs)"""
+    gamma: float = 0.99
+    """the discount factor gamma (also the discount of the reward normaliser's return)"""
+    gae_lambda: float = 0.95
+    """the lambda of GAE"""
+    target_kl: float = 0.01
+    """delta of eq. 4: the bound on the mean KL(pi_new || pi_old) over the rollout's states"""
+    cg_damping: float = 0.1
+    """damping added to the Fisher-vector products: CG solves (F + damping I) x = g"""
+    cg_iters: int = 15
+    """conjugate-gradient iterations for x ~ F^-1 g (the issue fixes 15; zoo: cg_max_steps 25)"""
+    line_search_steps: int = 10
+    """the most backtracking steps of the line search (sb3: line_search_max_iter 10)"""
+    line_search_shrink: float = 0.8
+    """the factor by which each backtracking step shrinks the step (sb3: line_search_shrinking_factor 0.8)"""
+    learning_rate: float = 1e-3
+    """the Adam learning rate of the value network (zoo: 1e-3)"""
+    vf_epochs: int = 20
+    """epochs of value-network minibatch updates per rollout (zoo: n_critic_updates 20)"""
+    minibatch_size: int = 128
+    """the minibatch size of the value-network updates (zoo: batch_size 128); the policy step uses the whole rollout"""
+    hidden_size: int = 64
+    """the width of the two tanh hidden layers of the actor and of the critic (sb3 default net_arch 64, 64)"""
+    log_std_init: float = 0.0
+    """the initial state-independent log-std of the Gaussian policy (sb3 default 0)"""
+    norm_obs: bool = True
+    """running mean/std observation normalisation, clipped to +-clip_obs (zoo: normalize true, as VecNormalize)"""
+    norm_reward: bool = True
+    """scale rewards by the running std of the discounted return (zoo's normalize: true implies it in VecNormalize)"""
+    clip_obs: float = 10.0
+    """the bound on normalised observations (VecNormalize's clip_obs)"""
+    clip_reward: float = 10.0
+    """the bound on scaled rewards (VecNormalize's clip_reward)"""
+    norm_adv: bool = True
+    """normalise the advantages to zero mean and unit std before the policy step (sb3 default)"""
+    eval_every: int = 20000
+    """evaluate the deterministic policy every this many env steps"""
+    eval_episodes: int = 10
+    """the number of evaluation episodes"""
+
+
+def check_args(args: Args) -> None:
+    """Refuses flag values that cannot work, with one line each, before anything is built."""
+    problems = [
+        (args.num_envs < 1 or args.minibatch_size < 1, "--num-envs and --minibatch-size must be positive"),
+        (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
+        (args.num_steps % args.num_envs != 0, "--num-steps must be divisible by --num-envs"),
+        (args.num_steps % args.minibatch_size != 0,
+         f"--num-steps {args.num_steps} is not divisible into minibatches of --minibatch-size {args.minibatch_size}"),
+        (not args.target_kl > 0, "--target-kl must be positive"),
+        (args.cg_damping < 0, "--cg-damping must be non-negative"),
+        (args.cg_iters < 1 or args.line_search_steps < 1 or args.vf_epochs < 1,
+         "--cg-iters, --line-search-steps and --vf-epochs must be at least 1"),
+        (not 0.0 < args.line_search_shrink < 1.0, "--line-search-shrink must lie in (0, 1)"),
+        (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
+        (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
+        (args.hidden_size < 1, "--hidden-size must be positive"),
+        (not (args.clip_obs > 0 and args.clip_reward > 0), "--clip-obs and --clip-reward must be positive"),
+        (args.eval_every < 1 or args.eval_episodes < 1, "--eval-every and --eval-episodes must be positive"),
+    ]
+    for failed, message in problems:
+        if failed:
+            raise SystemExit(f"error: {message}")
+
+
+# ---------------------------------------------------------------- environments
+def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
+    """One env with float32 observations; DM-Control tasks come through shimmy with flattened observations."""
+    try:
+        if env_id.startswith("dm_control/"):
+            import shimmy
+
+            gym.register_envs(shimmy)
+        env = gym.make(env_id, render_mode=render_mode)
+    except gym.error.Error as e:
+        raise SystemExit(f"error: cannot make --env-id {env_id!r}: {e}")
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise SystemExit(f"error: {env_id} has a {type(env.action_space).__name__} action space; TRPO needs a continuous Box")
+    if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
+        raise SystemExit(f"error: {env_id} has unbounded actions; TRPO rescales actions to finite Box bounds")
+    if isinstance(env.observation_space, gym.spaces.Dict):
+        env = gym.wrappers.FlattenObservation(env)
+    space = env.observation_space
+    float32_space = gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
+    env = gym.wrappers.TransformObservation(env, lambda obs: obs.astype(np.float32), float32_space)
+    return gym.wrappers.RecordEpisodeStatistics(env)
+
+
+def make_vector_env(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
+    """SAME_STEP autoreset: a done step returns the reset observation and the true final one in infos,
+    so no transition ever starts from a final observation or ignores its action."""
+    return gym.vector.SyncVectorEnv(
+        [lambda: make_env(env_id) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+
+
+class RunningMeanStd:
+    """Running mean and variance of batches along axis 0 (Chan et al.'s parallel update, as sb3's RunningMeanStd)."""
+
+    def __init__(self, shape=(), epsilon: float = 1e-4):
+        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), epsilon
+
+    def update(self, x: np.ndarray) -> None:
+        n = x.shape[0]
+        batch_mean = x.sum(0) / n
+        centred = x - batch_mean
+        batch_var = (centred * centred).sum(0) / n  # by hand: np.mean + np.var measured 3x slower on [2, 11] batches
+        delta, total = batch_mean - self.mean, self.count + n
+        self.mean = self.mean + delta * n / total
+        self.var = (self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total
+        self.count = total
+
+
+class Normalizer:
+    """sb3's VecNormalize for the training envs: observations (x - mean) / sqrt(var + eps) clipped to +-clip_obs, and
+    rewards divided by the running std of each env's discounted return R_t = gamma R_{t-1} + r_t (reset at episode ends),
+    clipped to +-clip_reward. Its statistics are part of the saved model; update=False uses them frozen (evaluation)."""
+
+    def __init__(self, obs_dim: int, num_envs: int, gamma: float, norm_obs: bool = True, norm_reward: bool = True,
+                 clip_obs: float = 10.0, clip_reward: float = 10.0, epsilon: float = 1e-8):
+        self.norm_obs, self.norm_reward, self.gamma = norm_obs, norm_reward, gamma
+        self.clip_obs, self.clip_reward, self.epsilon = clip_obs, clip_reward, epsilon
+        self.obs_rms, self.ret_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())
+        self.returns = np.zeros(num_envs)
+
+    def observation(self, obs: np.ndarray, update: bool) -> np.ndarray:
+        """[..., obs_dim] -> normalised float32; update=True first adds the batch [N, obs_dim] to the statistics."""
+        if not self.norm_obs:
+            return obs.astype(np.float32)
+        if update:
+            self.obs_rms.update(obs)
+        scaled = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
+        return np.clip(scaled, -self.clip_obs, self.clip_obs).astype(np.float32)
+
+    def reward(self, reward: np.ndarray, dones: np.ndarray) -> np.ndarray:
+        """The training reward of one vector step [N]; always updates the return statistics."""
+        if not self.norm_reward:
+            return reward.astype(np.float32)
+        self.returns = self.returns * self.gamma + reward
+        self.ret_rms.update(self.returns)
+        scaled = np.clip(reward / np.sqrt(self.ret_rms.var + self.epsilon), -self.clip_reward, self.clip_reward)
+        self.returns[dones] = 0.0
+        return scaled.astype(np.float32)
+
+    def state_dict(self) -> dict:
+        return {f"{name}_{field}": getattr(getattr(self, name), field)
+                for name in ("obs_rms", "ret_rms") for field in ("mean", "var", "count")} | {"returns": self.returns}
+
+    def load_state_dict(self, state: dict) -> None:
+        for key, value in state.items():
+            if key == "returns":
+                self.returns = np.array(value)
+            else:
+                name, field = key.rsplit("_", 1)
+                setattr(getattr(self, name), field, np.array(value) if field != "count" else value)
+
+
+# ---------------------------------------------------------------- networks
+def mlp(fan_in: int, fan_out: int, hidden: int, out_std: float) -> nn.Sequential:
+    """fan_in -> hidden -> hidden -> fan_out with tanh activations, orthogonal init (sb3's ortho_init)."""
+    layers = []
+    for size_in, size_out, std in ((fan_in, hidden, math.sqrt(2)), (hidden, hidden, math.sqrt(2)), (hidden, fan_out, out_std)):
+        layer = nn.Linear(size_in, size_out)
+        nn.init.orthogonal_(layer.weight, std)
+        nn.init.zeros_(layer.bias)
+        layers += [layer, nn.Tanh()]
+    return nn.Sequential(*layers[:-1])
+
+
+class Actor(nn.Module):
+    """Gaussian policy N(mean(s), exp(log_std)) with a state-independent log-std (as sb3). Its sample u lives in the
+    Box's [-1, 1]-normalised units and is clipped into the bounds only on its way into the env: no tanh, so the
+    stored log pi(u|s) is the plain Gaussian's, finite for every u."""
+
+    def __init__(self, obs_dim: int, action_space: gym.spaces.Box, hidden: int, log_std_init: float = 0.0):
+        super().__init__()
+        act_dim = int(np.prod(action_space.shape))
+        self.mean = mlp(obs_dim, act_dim, hidden, out_std=0.01)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std_init)))
+        low = torch.as_tensor(action_space.low, dtype=torch.float32)
+        high = torch.as_tensor(action_space.high, dtype=torch.float32)
+        self.register_buffer("action_scale", (high - low) / 2)
+        self.register_buffer("action_bias", (high + low) / 2)
+
+    def forward(self, obs: torch.Tensor):
+        mean = self.mean(obs)
+        return mean, self.log_std.expand_as(mean)
+
+    def sample(self, obs: torch.Tensor) -> torch.Tensor:
+        mean, log_std = self(obs)
+        return mean + log_std.exp() * torch.randn_like(mean)
+
+    def env_action(self, u: torch.Tensor) -> torch.Tensor:
+        return self.action_bias + self.action_scale * u.clamp(-1.0, 1.0)
+
+
+class Critic(nn.Module):
+    """The separate value network V(s)."""
+
+    def __init__(self, obs_dim: int, hidden: int):
+        super().__init__()
+        self.net = mlp(obs_dim, 1, hidden, out_std=1.0)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+# ---------------------------------------------------------------- the math of TRPO
+def gaussian_log_prob(mean, log_std, u) -> torch.Tensor:
+    """log N(u; mean, diag(exp(2 log_std))), summed over the action dims."""
+    z = (u - mean) * torch.exp(-log_std)
+    return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def mean_kl(p_mean, p_log_std, q_mean, q_log_std) -> torch.Tensor:
+    """E_s[KL(p || q)] of diagonal Gaussians, summed over action dims, averaged over the states (eq. 4 with p = pi',
+    q = pi): log(sigma_q / sigma_p) + (sigma_p^2 + (mu_p - mu_q)^2) / (2 sigma_q^2) - 1/2."""
+    kl = q_log_std - p_log_std + (torch.exp(2 * p_log_std) + (p_mean - q_mean).pow(2)) / (2 * torch.exp(2 * q_log_std)) - 0.5
+    return kl.sum(-1).mean()
+
+
+def surrogate(newlogp, oldlogp, advantages) -> torch.Tensor:
+    """Eq. 3: E_{s,a ~ pi}[pi'(a|s) / pi(a|s) A(s, a)], the importance-sampled advantage of the new policy."""
+    return (torch.exp(newlogp - oldlogp) * advantages).mean()
+
+
+def conjugate_gradient(Avp: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, iters: int, tol: float = 1e-10):
+    """x ~ A^-1 b for symmetric positive-definite A known only through v -> A v (Schulman et al. 2015, App. C);
+    stops early once the squared residual |b - A x|^2 falls below tol. x = 0 for b = 0."""
+    x = torch.zeros_like(b)
+    r, p = b.clone(), b.clone()
+    rr = r @ r
+    for _ in range(iters):
+        if rr < tol:
+            break
+        Ap = Avp(p)
+        alpha = rr / (p @ Ap)
+        x += alpha * p
+        r -= alpha * Ap
+        rr, rr_old = r @ r, rr
+        p = r + (rr / rr_old) * p
+    return x
+
+
+def flat_grad(output: torch.Tensor, params, **kw) -> torch.Tensor:
+    return torch.cat([g.reshape(-1) for g in torch.autograd.grad(output, params, **kw)])
+
+
+def fisher_vector_product(actor: Actor, obs: torch.Tensor, damping: float) -> Callable[[torch.Tensor], torch.Tensor]:
+    """v -> (F + damping I) v, F the Fisher matrix of the policy on `obs` = the Hessian of
+    theta -> mean KL(pi_theta || pi_theta0) at theta0, by double back-prop: grad_theta (grad_theta KL . v).
+    The KL and its first gradient are built once and reused by every product (15 CG iterations)."""
+    params = list(actor.parameters())
+    mean, log_std = actor(obs)
+    kl = mean_kl(mean, log_std, mean.detach(), log_std.detach())
+    grad_kl = flat_grad(kl, params, create_graph=True)
+    return lambda v: flat_grad(grad_kl @ v, params, retain_graph=True) + damping * v
+
+
+def trpo_step(actor: Actor, obs, u, oldlogp, advantages, max_kl: float, damping: float, cg_iters: int,
+              line_search_steps: int, line_search_shrink: float) -> dict:
+    """One natural-gradient trust-region step on a fixed batch, in place on the actor's parameters:
+    g = grad of the surrogate (eq. 3), x ~ (F + damping I)^-1 g by CG, full step sqrt(2 delta / x^T (F + damping I) x) x
+    (the step on which the damped quadratic model of the KL reaches delta, eq. 4; as sb3, so with damping the true KL
+    of the full step is below delta), then backtracking by line_search_shrink: the first
+    step with mean KL <= delta and surrogate improvement > 0 is kept; if none is, the parameters are restored
+    bit for bit. Returns kl and improvement of the kept step (0 when rejected), steps tried, accepted, the surrogate
+    before the step and full_step_kl, the KL of the untruncated step (delta where the quadratic model is exact)."""
+    params = list(actor.parameters())
+    with torch.no_grad():
+        old_mean, old_log_std = actor(obs)
+    mean, log_std = actor(obs)
+    objective = surrogate(gaussian_log_prob(mean, log_std, u), oldlogp, advantages)
+    g = flat_grad(objective, params)
+    Fvp = fisher_vector_product(actor, obs, damping)
+    x = conjugate_gradient(Fvp, g, cg_iters)
+    xFx = (x @ Fvp(x)).item()
+    info = dict(kl=0.0, improvement=0.0, steps=0, accepted=False, objective=objective.item(), full_step_kl=0.0)
+    if not (math.isfinite(xFx) and xFx > 0):  # g = 0 (e.g. all advantages 0): no direction to step in
+        return info
+    full_step = math.sqrt(2 * max_kl / xFx) * x
+    theta_old = parameters_to_vector(params).detach().clone()
+    with torch.no_grad():
+        for k in range(line_search_steps):
+            vector_to_parameters(theta_old + line_search_shrink**k * full_step, params)
+            new_mean, new_log_std = actor(obs)
+            kl = mean_kl(new_mean, new_log_std, old_mean, old_log_std).item()
+            improvement = (surrogate(gaussian_log_prob(new_mean, new_log_std, u), oldlogp, advantages) - objective).item()
+            if k == 0:
+                info["full_step_kl"] = kl
+            if kl <= max_kl and improvement > 0:
+                return info | dict(kl=kl, improvement=improvement, steps=k + 1, accepted=True)
+        vector_to_parameters(theta_old, params)
+    return info | dict(steps=line_search_steps)
+
+
+def bootstrap_values(critic: Critic, obs, next_obs, terminations, dones):
+    """V(s_t) and V(s'_t) over a [T, N] rollout, s'_t the true next observation. Inside an episode s'_t is s_{t+1},
+    so V(s'_t) = V(s_{t+1}) is reused; it is evaluated apart only where the rollout is cut: on truncation (from the
+    true final observation, not the reset one) and after the last step. Terminations do not bootstrap at all."""
+    values = critic(obs)
+    cut = dones.bool() & ~terminations.bool()
+    cut[-1] = True
+    next_values = torch.cat([values[1:], torch.zeros_like(values[:1])])
+    next_values[cut] = critic(next_obs[cut])
+    return values, next_values
+
+
+def gae(rewards, values, next_values, terminations, dones, gamma: float, lam: float) -> torch.Tensor:
+    """GAE (Schulman et al. 2016) over [T, N] tensors: delta_t = r_t + gamma (1 - term_t) V(s'_t) - V(s_t) and
+    A_t = delta_t + gamma lam (1 - done_t) A_{t+1}, with nothing continued past the rollout's last step."""
+    deltas = (rewards + gamma * (1.0 - terminations) * next_values - values).cpu().numpy()
+    decay = (gamma * lam * (1.0 - dones)).cpu().numpy()
+    advantages = np.zeros_like(deltas)
+    running = np.zeros_like(deltas[0])
+    for t in reversed(range(len(deltas))):  # in NumPy: thousands of tiny torch ops would cost more
+        running = deltas[t] + decay[t] * running
+        advantages[t] = running
+    return torch.as_tensor(advantages, device=rewards.device)
+
+
+def train_value(critic: Critic, optimizer, obs, returns, epochs: int, minibatch_size: int) -> float:
+    """Adam on the MSE to the GAE returns A_t + V(s_t), `epochs` shuffled passes of minibatches (sb3's critic update);
+    returns the mean minibatch loss."""
+    total = torch.zeros((), device=obs.device)
+    for _ in range(epochs):
+        perm = torch.randperm(len(obs), device=obs.device)
+        for start in range(0, len(obs), minibatch_size):
+            idx = perm[start : start + minibatch_size]
+            loss = F.mse_loss(critic(obs[idx]), returns[idx])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total += loss.detach()
+    return total.item() / (epochs * math.ceil(len(obs) / minibatch_size))
+
+
+# ---------------------------------------------------------------- acting, collecting, evaluating
+def collect_rollout(envs, actor: Actor, normalizer: Normalizer, next_obs: np.ndarray, steps_per_env: int, device):
+    """One on-policy batch as [T, N, ...] tensors, from the normalised observation next_obs; returns it, the normalised
+    observation to continue from, and (return, length, env steps into the rollout) of every episode that ended.
+    With SAME_STEP autoreset each stored transition is a real env step, and s' is the true final observation where an
+    episode ended (normalised with the statistics that include this step, as VecNormalize does)."""
+    n = envs.num_envs
+    obs_dim, act_dim = next_obs.shape[1], envs.single_action_space.shape[0]
+    D = {
+        "obs": np.zeros((steps_per_env, n, obs_dim), np.float32),
+        "u": np.zeros((steps_per_env, n, act_dim), np.float32),
+        "rewards": np.zeros((steps_per_env, n), np.float32),
+        "next_obs": np.zeros((steps_per_env, n, obs_dim), np.float32),
+        "terminations": np.zeros((steps_per_env, n), np.float32),
+        "dones": np.zeros((steps_per_env, n), np.float32),
+    }
+    episodes = []
+    for t in range(steps_per_env):
+        with torch.inference_mode():
+            u = actor.sample(torch.as_tensor(next_obs, device=device))
+            action = actor.env_action(u).cpu().numpy()
+        D["obs"][t], D["u"][t] = next_obs, u.cpu().numpy()
+        raw_obs, reward, terminated, truncated, infos = envs.step(action)
+        dones = terminated | truncated
+        D["rewards"][t], D["terminations"][t], D["dones"][t] = normalizer.reward(reward, dones), terminated, dones
+        next_obs = normalizer.observation(raw_obs, update=True)
+        D["next_obs"][t] = next_obs
+        if "_final_obs" in infos:
+            for i in np.flatnonzero(infos["_final_obs"]):
+                D["next_obs"][t, i] = normalizer.observation(infos["final_obs"][i], update=False)
+                episode = infos["final_info"]["episode"]
+                episodes.append((float(episode["r"][i]), int(episode["l"][i]), (t + 1) * n))
+    batch = {k: torch.as_tensor(v, device=device) for k, v in D.items()}
+    with torch.no_grad():  # log pi_old(u|s) of the whole rollout at once: the policy did not change while collecting
+        batch["logp"] = gaussian_log_prob(*actor(batch["obs"]), batch["u"])
+    return batch, next_obs, episodes
+
+
+EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with training
+
+
+def evaluate(actor: Actor, normalizer: Normalizer, eval_env, episodes: int, seed: int, device) -> list:
+    """Deterministic evaluation, action = the mean clipped and rescaled, observations normalised with frozen statistics;
+    episode i starts from reset(seed=seed + 10000 + i)."""
+    returns = []
+    for i in range(episodes):
+        obs, _ = eval_env.reset(seed=seed + EVAL_SEED_OFFSET + i)
+        done, total = False, 0.0
+        while not done:
+            with torch.inference_mode():
+                mean, _ = actor(torch.as_tensor(normalizer.observation(obs, update=False), device=device))
+                action = actor.env_action(mean).cpu().numpy()
+            obs, reward, terminated, truncated, _ = eval_env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+def make_eval_env(args: Args, run_name: str) -> gym.Env:
+    if not args.capture_video:
+        return make_env(args.env_id)
+    env = make_env(args.env_id, render_mode="rgb_array")
+    return gym.wrappers.RecordVideo(env, f"videos/{run_name}", episode_trigger=lambda k: k % args.eval_episodes == 0)
+
+
+def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device):
+    """Actor, critic and normaliser of a run with these args."""
+    actor = Actor(obs_dim, action_space, args.hidden_size, args.log_std_init).to(device)
+    critic = Critic(obs_dim, args.hidden_size).to(device)
+    normalizer = Normalizer(obs_dim, args.num_envs, args.gamma, args.norm_obs, args.norm_reward,
+                            args.clip_obs, args.clip_reward)
+    return actor, critic, normalizer
+
+
+def load_checkpoint(path: str, device):
+    """Rebuilds actor, critic and normaliser (with its saved statistics) from a --save-model file."""
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except (OSError, RuntimeError) as e:
+        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r}: {e}")
+    saved = Args(**ckpt["args"])
+    env = make_env(saved.env_id)
+    actor, critic, normalizer = build(saved, env.observation_space.shape[0], env.action_space, device)
+    env.close()
+    actor.load_state_dict(ckpt["actor"])
+    critic.load_state_dict(ckpt["critic"])
+    normalizer.load_state_dict(ckpt["normalizer"])
+    return actor, critic, normalizer, saved, ckpt
+
+
+# ---------------------------------------------------------------- training
+def main(argv=None):
+    args = tyro.cli(Args, args=argv)
+    check_args(args)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if args.eval_checkpoint:
+        actor, _, normalizer, saved, _ = load_checkpoint(args.eval_checkpoint, device)
+        eval_env = make_env(saved.env_id)
+        returns = evaluate(actor, normalizer, eval_env, args.eval_episodes, args.seed, device)
+        print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
+        return SimpleNamespace(eval_returns=returns, normalizer=normalizer)
+    return train(args, device)
+
+
+def train(args: Args, device):
+    run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+
+    envs = make_vector_env(args.env_id, args.num_envs)
+    eval_env = make_eval_env(args, run_name)
+    obs_dim = envs.single_observation_space.shape[0]
+    actor, critic, normalizer = build(args, obs_dim, envs.single_action_space, device)
+    fused = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    critic_optimizer = optim.Adam(critic.parameters(), lr=args.learning_rate, **fused)
+
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    steps_per_env = args.num_steps // args.num_envs
+    num_iterations = args.total_timesteps // args.num_steps
+    global_step, next_eval, eval_returns, eval_history, rejected = 0, args.eval_every, [], [], 0
+    raw_obs, _ = envs.reset(seed=args.seed)
+    next_obs = normalizer.observation(raw_obs, update=True)
+    start_time = time.time()
+    bar = tqdm(total=num_iterations * args.num_steps, disable=not args.progress_bar, unit="step")
+    last_return = float("nan")
+
+    for iteration in range(1, num_iterations + 1):
+        # ---- rollout with the current policy
+        t_rollout = time.time()
+        D, next_obs, episodes = collect_rollout(envs, actor, normalizer, next_obs, steps_per_env, device)
+        for ep_return, ep_length, steps_in in episodes:
+            writer.add_scalar("charts/episodic_return", ep_return, global_step + steps_in)
+            writer.add_scalar("charts/episodic_length", ep_length, global_step + steps_in)
+            last_return = ep_return
+        global_step += args.num_steps
+        t_rollout = time.time() - t_rollout
+
+        # ---- advantages from the value network that collected the rollout (as sb3: policy step first, then critic)
+        t0 = time.time()
+        with torch.no_grad():
+            values, next_values = bootstrap_values(critic, D["obs"], D["next_obs"], D["terminations"], D["dones"])
+            advantages = gae(D["rewards"], values, next_values, D["terminations"], D["dones"], args.gamma, args.gae_lambda)
+            returns = (advantages + values).reshape(-1)
+        flat = {k: D[k].reshape(args.num_steps, *D[k].shape[2:]) for k in ("obs", "u", "logp")}
+        adv = advantages.reshape(-1)
+        if args.norm_adv:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+
+        # ---- the trust-region policy step (eqs. 3-4)
+        info = trpo_step(actor, flat["obs"], flat["u"], flat["logp"], adv, args.target_kl, args.cg_damping,
+                         args.cg_iters, args.line_search_steps, args.line_search_shrink)
+        rejected += not info["accepted"]
+        t_policy = time.time() - t0
+
+        # ---- the value network on the GAE returns
+        t0 = time.time()
+        value_loss = train_value(critic, critic_optimizer, flat["obs"], returns, args.vf_epochs, args.minibatch_size)
+        t_value = time.time() - t0
+
+        # ---- logging (CleanRL keys), once per update
+        writer.add_scalar("charts/learning_rate", args.learning_rate, global_step)
+        writer.add_scalar("losses/kl", info["kl"], global_step)
+        writer.add_scalar("losses/surrogate_improvement", info["improvement"], global_step)
+        writer.add_scalar("losses/line_search_steps", info["steps"], global_step)
+        writer.add_scalar("losses/line_search_accepted", float(info["accepted"]), global_step)
+        writer.add_scalar("losses/full_step_kl", info["full_step_kl"], global_step)
+        writer.add_scalar("losses/rejected_updates", rejected, global_step)
+        writer.add_scalar("losses/policy_objective", info["objective"], global_step)
+        writer.add_scalar("losses/value_loss", value_loss, global_step)
+        writer.add_scalar("losses/std", actor.log_std.exp().mean().item(), global_step)
+        writer.add_scalar("losses/explained_variance",
+                          (1 - (returns - values.reshape(-1)).var() / returns.var().clamp_min(1e-8)).item(), global_step)
+        writer.add_scalar("losses/advantage_std", advantages.std().item(), global_step)
+        writer.add_scalar("time/rollout_s", t_rollout, global_step)
+        writer.add_scalar("time/policy_s", t_policy, global_step)
+        writer.add_scalar("time/value_s", t_value, global_step)
+        sps = int(global_step / (time.time() - start_time))
+        writer.add_scalar("charts/SPS", sps, global_step)
+
+        # ---- deterministic evaluation on a separate env, normaliser frozen
+        if global_step >= next_eval or iteration == num_iterations:
+            eval_returns = evaluate(actor, normalizer, eval_env, args.eval_episodes, args.seed, device)
+            writer.add_scalar("eval/episodic_return", np.mean(eval_returns), global_step)
+            writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
+            eval_history.append((global_step, float(np.mean(eval_returns))))
+            while next_eval <= global_step:
+                next_eval += args.eval_every
+        bar.update(args.num_steps)
+        bar.set_postfix(SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}")
+    bar.close()
+
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        torch.save({"args": asdict(args), "actor": actor.state_dict(), "critic": critic.state_dict(),
+                    "normalizer": normalizer.state_dict(), "global_step": global_step,
+                    "eval_return": float(np.mean(eval_returns))}, model_path)
+        print(f"model saved to {model_path}")
+    envs.close()
+    eval_env.close()
+    writer.close()
+    if args.track:
+        wandb.finish()
+    return SimpleNamespace(run_dir=f"runs/{run_name}", actor=actor, critic=critic, normalizer=normalizer,
+                           eval_returns=eval_returns, eval_history=eval_history, global_step=global_step)
+
+
+if __name__ == "__main__":
+    main()
