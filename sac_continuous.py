@@ -1,0 +1,538 @@
+# SAC baseline: Soft Actor-Critic with automatic temperature (Haarnoja et al. 2018, "Soft Actor-Critic
+# Algorithms and Applications"), the mathematics of CleanRL's `sac_continuous_action.py`, made correct for
+# gymnasium >= 1.0, with a numerically stable tanh log-prob, the PPO+ evaluation protocol, and a faster update.
+# CleanRL-style single file: it imports nothing from the other scripts. Usage, flags and what is logged: README.md.
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass
+from types import SimpleNamespace
+from typing import Optional
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for --capture-video
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda will be used when it is available"""
+    threads: Optional[int] = None
+    """the number of torch CPU threads; by default torch's own choice (one per core)"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "ppo-plus"
+    """the wandb's project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to record videos of the first evaluation episode of each evaluation (in `videos/{run_name}`)"""
+    save_model: bool = False
+    """whether to save the agent to `runs/{run_name}/{exp_name}.cleanrl_model` at the end of training"""
+    eval_checkpoint: Optional[str] = None
+    """path of a saved model: evaluate it deterministically for --eval-episodes episodes and exit"""
+    progress_bar: bool = True
+    """whether to show a progress bar with step, SPS and the last return"""
+
+    # Algorithm specific arguments (defaults: CleanRL's sac_continuous_action.py)
+    env_id: str = "Hopper-v5"
+    """the id of the environment (MuJoCo-v5, or DM-Control as `dm_control/dog-stand-v0`)"""
+    total_timesteps: int = 1000000
+    """total timesteps of the experiments"""
+    num_envs: int = 1
+    """the number of parallel game environments (one gradient step per vector step, as CleanRL)"""
+    buffer_size: int = 1000000
+    """the replay memory buffer size"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    tau: float = 0.005
+    """target smoothing coefficient (Polyak)"""
+    batch_size: int = 256
+    """the batch size of sample from the replay memory"""
+    learning_starts: int = 5000
+    """timestep to start learning; the steps before it take uniformly random actions"""
+    policy_lr: float = 3e-4
+    """the learning rate of the policy network optimizer"""
+    q_lr: float = 1e-3
+    """the learning rate of the Q network optimizer and of the temperature (as CleanRL)"""
+    policy_frequency: int = 2
+    """the frequency of training policy (delayed): every this many steps, this many actor updates"""
+    target_network_frequency: int = 1
+    """the frequency of updates for the target networks"""
+    alpha: float = 0.2
+    """entropy regularization coefficient (used only with --no-autotune)"""
+    autotune: bool = True
+    """automatic tuning of the entropy coefficient towards the target entropy -action_dim"""
+    hidden_size: int = 256
+    """the width of the two hidden layers of the actor and of each critic"""
+    eval_every: int = 20000
+    """evaluate the deterministic policy every this many env steps"""
+    eval_episodes: int = 10
+    """the number of evaluation episodes"""
+    log_every: int = 100
+    """log the losses every this many steps (the only place the update leaves the tensors)"""
+
+
+def check_args(args: Args) -> None:
+    """Refuses flag values that cannot work, with one line each, before anything is built."""
+    problems = [
+        (args.total_timesteps <= args.learning_starts,
+         f"--total-timesteps {args.total_timesteps} must exceed --learning-starts {args.learning_starts}: no update would run"),
+        (args.learning_starts < 0, "--learning-starts must be non-negative"),
+        (args.num_envs < 1 or args.batch_size < 1, "--num-envs and --batch-size must be positive"),
+        (args.buffer_size < args.batch_size, f"--buffer-size {args.buffer_size} must hold one batch (--batch-size {args.batch_size})"),
+        (args.policy_frequency < 1 or args.target_network_frequency < 1,
+         "--policy-frequency and --target-network-frequency must be at least 1"),
+        (not 0.0 < args.tau <= 1.0, "--tau must lie in (0, 1]"),
+        (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
+        (args.alpha < 0, "--alpha must be non-negative"),
+        (args.threads is not None and args.threads < 1, "--threads must be at least 1"),
+        (args.eval_every < 1 or args.eval_episodes < 1 or args.log_every < 1,
+         "--eval-every, --eval-episodes and --log-every must be positive"),
+    ]
+    for failed, message in problems:
+        if failed:
+            raise SystemExit(f"error: {message}")
+
+
+# ---------------------------------------------------------------- environments
+def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
+    """One env with float32 observations; DM-Control tasks come through shimmy with flattened observations."""
+    try:
+        if env_id.startswith("dm_control/"):
+            import shimmy
+
+            gym.register_envs(shimmy)
+        env = gym.make(env_id, render_mode=render_mode)
+    except gym.error.Error as e:
+        raise SystemExit(f"error: cannot make --env-id {env_id!r}: {e}")
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise SystemExit(f"error: {env_id} has a {type(env.action_space).__name__} action space; SAC needs a continuous Box")
+    if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
+        raise SystemExit(f"error: {env_id} has unbounded actions; SAC rescales tanh actions to finite Box bounds")
+    if isinstance(env.observation_space, gym.spaces.Dict):
+        env = gym.wrappers.FlattenObservation(env)
+    space = env.observation_space
+    float32_space = gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
+    env = gym.wrappers.TransformObservation(env, lambda obs: obs.astype(np.float32), float32_space)
+    return gym.wrappers.RecordEpisodeStatistics(env)
+
+
+def make_vector_env(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
+    """SAME_STEP autoreset: a done step returns the reset observation and the true final one in infos,
+    so no stored transition ever starts from a final observation or ends in a reset one."""
+    return gym.vector.SyncVectorEnv(
+        [lambda: make_env(env_id) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
+
+
+# ---------------------------------------------------------------- networks
+def linear_init_(weight: torch.Tensor, bias: torch.Tensor, fan_in: int) -> None:
+    """nn.Linear's default initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and bias (CleanRL's)."""
+    bound = 1.0 / math.sqrt(fan_in)
+    nn.init.uniform_(weight, -bound, bound)
+    nn.init.uniform_(bias, -bound, bound)
+
+
+class TwinQ(nn.Module):
+    """Both soft Q-networks Q_1, Q_2 (256x256 ReLU, CleanRL's SoftQNetwork) as one network whose layers are
+    batched matmuls over the critic index: (s, a) [B, obs], [B, act] -> [2, B]. Weight k of layer l is
+    critic k's nn.Linear weight transposed, so Q_k here is exactly the separate critic with those weights."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, num_critics: int = 2):
+        super().__init__()
+        sizes = [obs_dim + act_dim, hidden, hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            weight, bias = torch.empty(num_critics, fan_in, fan_out), torch.empty(num_critics, 1, fan_out)
+            linear_init_(weight, bias, fan_in)
+            self.weights.append(nn.Parameter(weight))
+            self.biases.append(nn.Parameter(bias))
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs, action], dim=-1)
+        x = x.expand(len(self.weights[0]), *x.shape)
+        last = len(self.weights) - 1
+        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(bias, x, weight)
+            if i < last:
+                x = x.relu_()  # in place: baddbmm's backward does not need its output
+        return x.squeeze(-1)
+
+
+LOG_STD_MAX = 2
+LOG_STD_MIN = -5
+
+
+class Actor(nn.Module):
+    """CleanRL's actor: 256x256 ReLU trunk, mean and log-std heads, log-std squashed into [LOG_STD_MIN, LOG_STD_MAX]
+    by tanh; the action is a = bias + scale * tanh(u), u ~ N(mean, std) reparameterised."""
+
+    def __init__(self, obs_dim: int, action_space: gym.spaces.Box, hidden: int):
+        super().__init__()
+        act_dim = int(np.prod(action_space.shape))
+        self.fc1 = nn.Linear(obs_dim, hidden)
+        self.fc2 = nn.Linear(hidden, hidden)
+        self.fc_mean = nn.Linear(hidden, act_dim)
+        self.fc_logstd = nn.Linear(hidden, act_dim)
+        low = torch.as_tensor(action_space.low, dtype=torch.float32)
+        high = torch.as_tensor(action_space.high, dtype=torch.float32)
+        self.register_buffer("action_scale", (high - low) / 2)
+        self.register_buffer("action_bias", (high + low) / 2)
+
+    def forward(self, obs: torch.Tensor):
+        x = self.fc2(self.fc1(obs).relu_()).relu_()
+        log_std = torch.tanh(self.fc_logstd(x))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # From SpinUp / Denis Yarats
+        return self.fc_mean(x), log_std
+
+    def sample(self, obs: torch.Tensor):
+        """a ~ pi(.|s) by the reparameterisation a = bias + scale * tanh(mean + std * eps), and log pi(a|s)."""
+        return self.sample_from(*self(obs))
+
+    def sample_from(self, mean: torch.Tensor, log_std: torch.Tensor):
+        u = mean + log_std.exp() * torch.randn_like(mean)
+        return self.env_action(u), tanh_log_prob(mean, log_std, u, self.action_scale)
+
+    def env_action(self, u: torch.Tensor) -> torch.Tensor:
+        return self.action_bias + self.action_scale * torch.tanh(u)
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The env action a ~ pi(.|s) for a batch of observations, without the log-prob acting does not need."""
+        mean, log_std = self(torch.as_tensor(obs, device=self.action_scale.device))
+        return self.env_action(mean + log_std.exp() * torch.randn_like(mean)).cpu().numpy()
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        """The evaluation action bias + scale * tanh(mean)."""
+        return self.env_action(self(obs)[0])
+
+
+# ---------------------------------------------------------------- the math of SAC
+LOG2 = math.log(2.0)
+
+
+def tanh_log_prob(mean, log_std, u, action_scale) -> torch.Tensor:
+    """log pi(a|s) of a = bias + scale * tanh(u), u ~ N(mean, std) (SAC's "enforcing action bounds", Haarnoja et
+    al. 2018a, appendix C): log N(u; mean, std) - sum log(1 - tanh(u)^2) - sum log(scale). The Jacobian term uses
+    the stable identity log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)); CleanRL's log(scale (1 - a^2) + 1e-6)
+    is biased by the 1e-6 and saturates at log(1e-6) once tanh(u) rounds to +-1 in float32 (|u| > ~9)."""
+    z = (u - mean) * torch.exp(-log_std)
+    logp = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    return logp - (2.0 * (LOG2 - u - F.softplus(-2.0 * u))).sum(-1) - torch.log(action_scale).sum()
+
+
+def soft_q_targets(qf_target, actor, next_obs, rewards, terminations, gamma: float, alpha) -> torch.Tensor:
+    """Clipped double-Q soft target of J_Q: y = r + gamma (1 - terminated) (min_k Qbar_k(s', a') - alpha log pi(a'|s')),
+    a' ~ pi(.|s'). s' is the true next observation, the final one where an episode ended: a truncated step
+    bootstraps from it, a terminated one does not bootstrap at all."""
+    with torch.no_grad():
+        next_actions, next_log_pi = actor.sample(next_obs)
+        min_q_next = qf_target(next_obs, next_actions).min(0).values - alpha * next_log_pi
+        return rewards + (1.0 - terminations) * gamma * min_q_next
+
+
+def polyak_update(online, target, tau: float) -> None:
+    """theta_bar <- tau theta + (1 - tau) theta_bar, in place over all tensors at once."""
+    with torch.no_grad():
+        torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+
+
+class ReplayBuffer:
+    """Preallocated FIFO replay memory of (s, a, r, s', terminated), a the env action, s' the true next observation."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
+        self.capacity, self.size, self.pos = capacity, 0, 0
+        # torch.empty: the pages of a large buffer are only touched as it fills
+        self.obs = torch.empty(capacity, obs_dim, device=device)
+        self.actions = torch.empty(capacity, act_dim, device=device)
+        self.rewards = torch.empty(capacity, device=device)
+        self.next_obs = torch.empty(capacity, obs_dim, device=device)
+        self.terminations = torch.empty(capacity, device=device)
+
+    def __len__(self):
+        return self.size
+
+    def fields(self):
+        return self.obs, self.actions, self.rewards, self.next_obs, self.terminations
+
+    def add(self, obs, actions, rewards, next_obs, terminations):
+        """One row per env; numpy arrays or tensors."""
+        n = len(obs)  # a slice unless the rows wrap around: index_put with an index tensor costs more
+        idx = slice(self.pos, self.pos + n) if self.pos + n <= self.capacity else torch.arange(self.pos, self.pos + n) % self.capacity
+        for store, value in zip(self.fields(), (obs, actions, rewards, next_obs, terminations)):
+            store[idx] = torch.as_tensor(np.asarray(value, dtype=np.float32)).to(store.device)
+        self.pos = (self.pos + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def sample(self, batch_size: int):
+        """Uniform with replacement, as CleanRL's buffer: (obs, actions, rewards, next_obs, terminations)."""
+        idx = torch.randint(0, self.size, (batch_size,), device=self.obs.device)
+        return tuple(store[idx] for store in self.fields())
+
+
+def make_learner(obs_dim: int, action_space: gym.spaces.Box, args: Args, device) -> SimpleNamespace:
+    """Actor, twin critics and their Polyak targets, the optimizers (fused Adam) and the temperature."""
+    act_dim, device = int(np.prod(action_space.shape)), torch.device(device)
+    actor = Actor(obs_dim, action_space, args.hidden_size).to(device)
+    qf = TwinQ(obs_dim, act_dim, args.hidden_size).to(device)
+    qf_target = TwinQ(obs_dim, act_dim, args.hidden_size).to(device)
+    qf_target.load_state_dict(qf.state_dict())
+    qf_target.requires_grad_(False)
+    fused = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    # log alpha starts at 0 (alpha = 1) and is tuned with the critics' learning rate, as CleanRL
+    log_alpha = torch.zeros(1, device=device, requires_grad=args.autotune)
+    return SimpleNamespace(
+        actor=actor, qf=qf, qf_target=qf_target, log_alpha=log_alpha, autotune=args.autotune,
+        target_entropy=-float(act_dim),
+        alpha=log_alpha.detach().exp() if args.autotune else torch.tensor(args.alpha, device=device),
+        q_optimizer=optim.Adam(qf.parameters(), lr=args.q_lr, **fused),
+        actor_optimizer=optim.Adam(actor.parameters(), lr=args.policy_lr, **fused),
+        a_optimizer=optim.Adam([log_alpha], lr=args.q_lr, **fused) if args.autotune else None,
+    )
+
+
+def update(learner: SimpleNamespace, batch, update_policy: bool, update_target: bool, args: Args) -> dict:
+    """One SAC gradient step as CleanRL orders it: critics on J_Q; if update_policy, policy_frequency steps of
+    actor (J_pi) and temperature (J(alpha)) on the same batch; then the Polyak step. Returns tensors for logging."""
+    L = learner
+    obs, actions, rewards, next_obs, terminations = batch
+    # ---- J_Q = sum_k mean (Q_k(s, a) - y)^2
+    next_q_value = soft_q_targets(L.qf_target, L.actor, next_obs, rewards, terminations, args.gamma, L.alpha)
+    qf_a_values = L.qf(obs, actions)
+    qf_losses = (qf_a_values - next_q_value).pow(2).mean(1)
+    qf_loss = qf_losses.sum()
+    L.q_optimizer.zero_grad(set_to_none=True)
+    qf_loss.backward()
+    L.q_optimizer.step()
+    out = dict(qf_a_values=qf_a_values.detach(), qf_losses=qf_losses.detach())
+
+    if update_policy:  # TD3-style delay, compensated by policy_frequency actor steps (CleanRL)
+        L.qf.requires_grad_(False)  # the actor's loss needs dQ/da only; the critics' grads would be discarded anyway
+        mean, log_std = L.actor(obs)
+        for k in range(args.policy_frequency):
+            # ---- J_pi = mean alpha log pi(a~|s) - min_k Q_k(s, a~), a~ reparameterised
+            pi, log_pi = L.actor.sample_from(mean, log_std)
+            actor_loss = (L.alpha * log_pi - L.qf(obs, pi).min(0).values).mean()
+            L.actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            L.actor_optimizer.step()
+            out["actor_loss"] = actor_loss.detach()
+            last = k == args.policy_frequency - 1
+            if last and not L.autotune:
+                break
+            # the updated actor's pi(.|s), shared by J(alpha) now and J_pi next: one forward pass, not two,
+            # and the noise is drawn in CleanRL's order, so the values are CleanRL's
+            with torch.set_grad_enabled(not last):
+                mean, log_std = L.actor(obs)
+            if L.autotune:
+                # ---- J(alpha) = mean -alpha (log pi(a|s) + target_entropy), a from the updated actor
+                with torch.no_grad():
+                    _, log_pi = L.actor.sample_from(mean, log_std)
+                alpha_loss = (-L.log_alpha.exp() * (log_pi + L.target_entropy)).mean()
+                L.a_optimizer.zero_grad(set_to_none=True)
+                alpha_loss.backward()
+                L.a_optimizer.step()
+                L.alpha = L.log_alpha.detach().exp()
+                out["alpha_loss"] = alpha_loss.detach()
+        L.qf.requires_grad_(True)
+
+    if update_target:
+        polyak_update(L.qf, L.qf_target, args.tau)
+    return out
+
+
+# ---------------------------------------------------------------- acting, collecting, evaluating
+def env_step(envs, buffer: ReplayBuffer, obs: np.ndarray, actions: np.ndarray):
+    """One vector step; stores one real transition per env and returns the observation to act from next and
+    (return, length) of every episode that ended. SAME_STEP autoreset: where an episode ended, the returned
+    observation is already the reset one and s' stored is the true final observation from infos["final_obs"]."""
+    next_obs, rewards, terminations, truncations, infos = envs.step(actions)
+    real_next_obs = next_obs.copy()
+    episodes = []
+    if "_final_obs" in infos:
+        for i in np.flatnonzero(infos["_final_obs"]):
+            real_next_obs[i] = infos["final_obs"][i]
+            episode = infos["final_info"]["episode"]
+            episodes.append((float(episode["r"][i]), int(episode["l"][i])))
+    buffer.add(obs, actions, rewards, real_next_obs, terminations)
+    return next_obs, episodes
+
+
+EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with training (as PPO+)
+
+
+def evaluate(actor, eval_env, episodes: int, seed: int, device) -> list:
+    """Deterministic evaluation, action tanh(mean) rescaled; episode i starts from reset(seed=seed + 10000 + i)."""
+    returns = []
+    for i in range(episodes):
+        obs, _ = eval_env.reset(seed=seed + EVAL_SEED_OFFSET + i)
+        done, total = False, 0.0
+        while not done:
+            with torch.inference_mode():
+                action = actor.deterministic(torch.as_tensor(obs, device=device).unsqueeze(0))[0].cpu().numpy()
+            obs, reward, terminated, truncated, _ = eval_env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+def make_eval_env(args: Args, run_name: str) -> gym.Env:
+    if not args.capture_video:
+        return make_env(args.env_id)
+    env = make_env(args.env_id, render_mode="rgb_array")
+    return gym.wrappers.RecordVideo(env, f"videos/{run_name}", episode_trigger=lambda k: k % args.eval_episodes == 0)
+
+
+def load_checkpoint(path: str, device):
+    """Rebuilds the learner from a --save-model file; returns it with the training args."""
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except (OSError, RuntimeError) as e:
+        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r}: {e}")
+    saved = Args(**ckpt["args"])
+    env = make_env(saved.env_id)
+    learner = make_learner(env.observation_space.shape[0], env.action_space, saved, device)
+    for name in ("actor", "qf", "qf_target"):
+        getattr(learner, name).load_state_dict(ckpt[name])
+    env.close()
+    return learner, saved
+
+
+def log_losses(writer, out: dict, alpha: torch.Tensor, step: int) -> None:
+    """CleanRL's loss keys; the only place the update's tensors are read back (.item())."""
+    for k in range(2):
+        writer.add_scalar(f"losses/qf{k + 1}_values", out["qf_a_values"][k].mean().item(), step)
+        writer.add_scalar(f"losses/qf{k + 1}_loss", out["qf_losses"][k].item(), step)
+    writer.add_scalar("losses/qf_loss", out["qf_losses"].sum().item() / 2.0, step)
+    writer.add_scalar("losses/alpha", alpha.item(), step)
+    for key in ("actor_loss", "alpha_loss"):
+        if key in out:
+            writer.add_scalar(f"losses/{key}", out[key].item(), step)
+
+
+# ---------------------------------------------------------------- training
+def main(argv=None):
+    args = tyro.cli(Args, args=argv)
+    check_args(args)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if args.eval_checkpoint:
+        learner, saved = load_checkpoint(args.eval_checkpoint, device)
+        eval_env = make_env(saved.env_id)
+        returns = evaluate(learner.actor, eval_env, args.eval_episodes, args.seed, device)
+        print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
+        return SimpleNamespace(eval_returns=returns)
+    return train(args, device)
+
+
+def train(args: Args, device):
+    run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+
+    envs = make_vector_env(args.env_id, args.num_envs)
+    envs.action_space.seed(args.seed)
+    eval_env = make_eval_env(args, run_name)
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    learner = make_learner(obs_dim, envs.single_action_space, args, device)
+    actor = learner.actor
+    buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    num_iterations = -(-args.total_timesteps // args.num_envs)
+    next_eval, eval_returns, eval_history = args.eval_every, [], []
+    obs, _ = envs.reset(seed=args.seed)
+    start_time = time.time()
+    learn_start = None  # (time, step) of the first update: SPS after the random warm-up
+    bar = tqdm(total=num_iterations * args.num_envs, disable=not args.progress_bar, unit="step")
+    last_return, out = float("nan"), {}
+
+    for iteration in range(num_iterations):
+        global_step = iteration * args.num_envs  # env steps before this one (CleanRL's global_step)
+        if global_step < args.learning_starts:
+            actions = envs.action_space.sample()
+        else:
+            actions = actor.act(obs)
+        obs, episodes = env_step(envs, buffer, obs, actions)
+        for ep_return, ep_length in episodes:
+            writer.add_scalar("charts/episodic_return", ep_return, global_step)
+            writer.add_scalar("charts/episodic_length", ep_length, global_step)
+            last_return = ep_return
+
+        if global_step > args.learning_starts:
+            if learn_start is None:
+                learn_start = (time.time(), global_step)
+            # the actor's and the temperature's last losses stay in `out` between their delayed updates
+            out |= update(learner, buffer.sample(args.batch_size), iteration % args.policy_frequency == 0,
+                          iteration % args.target_network_frequency == 0, args)
+
+        done_steps = global_step + args.num_envs
+        if iteration % args.log_every == 0 and "qf_losses" in out:
+            log_losses(writer, out, learner.alpha, global_step)
+        if iteration % args.log_every == 0 or done_steps >= num_iterations * args.num_envs:
+            sps = int(done_steps / (time.time() - start_time))
+            writer.add_scalar("charts/SPS", sps, global_step)
+            if learn_start is not None and global_step > learn_start[1]:
+                writer.add_scalar("charts/SPS_after_warmup",
+                                  int((global_step - learn_start[1]) / (time.time() - learn_start[0])), global_step)
+            bar.update(done_steps - bar.n)
+            bar.set_postfix(SPS=sps, ret=f"{last_return:.1f}",
+                            eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}")
+
+        # ---- deterministic evaluation on a separate env (the PPO+ protocol)
+        if done_steps >= next_eval or iteration == num_iterations - 1:
+            eval_returns = evaluate(actor, eval_env, args.eval_episodes, args.seed, device)
+            writer.add_scalar("eval/episodic_return", np.mean(eval_returns), done_steps)
+            writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), done_steps)
+            eval_history.append((done_steps, float(np.mean(eval_returns))))
+            while next_eval <= done_steps:
+                next_eval += args.eval_every
+    bar.close()
+
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        torch.save({"args": asdict(args), "actor": actor.state_dict(), "qf": learner.qf.state_dict(),
+                    "qf_target": learner.qf_target.state_dict(), "log_alpha": learner.log_alpha.detach(),
+                    "global_step": num_iterations * args.num_envs, "eval_return": float(np.mean(eval_returns))},
+                   model_path)
+        print(f"model saved to {model_path}")
+    envs.close()
+    eval_env.close()
+    writer.close()
+    if args.track:
+        wandb.finish()
+    return SimpleNamespace(run_dir=f"runs/{run_name}", learner=learner, actor=actor, buffer=buffer,
+                           eval_returns=eval_returns, eval_history=eval_history)
+
+
+if __name__ == "__main__":
+    main()

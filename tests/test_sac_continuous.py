@@ -1,0 +1,360 @@
+"""Tests of sac_continuous.py: the math (tanh log-prob, clipped double-Q targets, Polyak), the batched twin
+critic and the fast update against a plain CleanRL-shaped one, the data path (no reset transitions, truncation
+bootstraps), delayed policy updates, runs on MuJoCo and DM-Control, learning, determinism, bad input, save/load.
+Numbers in comments say why a threshold is where it is."""
+import math
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
+
+import sac_continuous as sac
+from conftest import ROOT, read_scalars
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import sac_speed  # noqa: E402  (the plain CleanRL-shaped update the benchmark times)
+
+TINY = ["--total-timesteps", "300", "--learning-starts", "100", "--batch-size", "32", "--hidden-size", "32",
+        "--eval-every", "200", "--eval-episodes", "1", "--log-every", "50", "--no-progress-bar", "--no-cuda"]
+LOSS_KEYS = {"losses/qf1_values", "losses/qf2_values", "losses/qf1_loss", "losses/qf2_loss", "losses/qf_loss",
+             "losses/actor_loss", "losses/alpha", "losses/alpha_loss", "charts/SPS", "charts/SPS_after_warmup",
+             "eval/episodic_return", "eval/episodic_return_std"}
+
+
+def run(*flags):
+    return sac.main([*TINY, *flags])
+
+
+def box(low, high):
+    return gym.spaces.Box(np.array(low, np.float32), np.array(high, np.float32))
+
+
+def plain_and_fast(obs_dim=5, act_dim=2, hidden=32, seed=0):
+    """A plain CleanRL-shaped learner and the script's learner holding the same weights."""
+    args = sac.Args(hidden_size=hidden)
+    space = box([-2.0] * act_dim, [2.0] * act_dim)
+    torch.manual_seed(seed)
+    plain = sac_speed.plain_learner(obs_dim, space, args)
+    fast = sac.make_learner(obs_dim, space, args, torch.device("cpu"))
+    sac_speed.copy_plain_into(plain, fast)
+    return plain, fast, args
+
+
+def random_batch(n=64, obs_dim=5, act_dim=2, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(n, obs_dim, generator=g), 4 * torch.rand(n, act_dim, generator=g) - 2,
+            torch.randn(n, generator=g), torch.randn(n, obs_dim, generator=g),
+            (torch.rand(n, generator=g) < 0.3).float())
+
+
+# ---------------------------------------------------------------- 1. log-prob
+def test_log_prob_is_finite_for_any_u_and_matches_float64():
+    u = torch.linspace(-50, 50, 20001).unsqueeze(-1)
+    mean, log_std = u + 1.2 * torch.sin(3 * u), torch.full_like(u, -0.2)
+    logp = sac.tanh_log_prob(mean, log_std, u, torch.ones(1))
+    assert torch.isfinite(logp).all()
+    # float64 reference through log(1 - tanh(u)^2) = -2 log cosh(u), accurate on all of [-50, 50]
+    u64 = u.double()
+    reference = (Normal(mean.double(), log_std.double().exp()).log_prob(u64) + 2 * torch.log(torch.cosh(u64))).sum(-1)
+    assert (logp.double() - reference).abs().max() < 1e-4
+    # CleanRL's log(1 - a^2 + 1e-6) saturates at log(1e-6) = -13.8 where the true term is -2 log cosh(50) = -98.6
+    cleanrl = (Normal(mean, log_std.exp()).log_prob(u) - torch.log(1 - torch.tanh(u) ** 2 + 1e-6)).sum(-1)
+    assert (cleanrl.double() - reference).abs().max() > 50
+
+
+def test_log_prob_equals_torch_tanh_transformed_normal_with_rescaling():
+    torch.manual_seed(0)
+    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 1.0])
+    scale, bias = (high - low) / 2, (high + low) / 2
+    mean, log_std = torch.randn(500, 2), torch.rand(500, 2) - 1.0
+    u = torch.rand(500, 2) * 4 - 2  # |u| < 2, where the reference's atanh is exact to float64
+    ours = sac.tanh_log_prob(mean, log_std, u, scale)
+    dist = TransformedDistribution(Normal(mean.double(), log_std.double().exp()),
+                                   [TanhTransform(), AffineTransform(bias.double(), scale.double())])
+    reference = dist.log_prob(bias + scale * torch.tanh(u.double())).sum(-1)
+    assert torch.allclose(ours.double(), reference, atol=1e-5)
+
+
+def test_actor_samples_inside_the_bounds_with_clamped_log_std_and_tanh_mean_eval_action():
+    torch.manual_seed(0)
+    actor = sac.Actor(3, box([-2, 0], [2, 1]), 16)
+    with torch.no_grad():
+        actor.fc_logstd.bias.fill_(100.0)  # saturates the tanh log-std squash at LOG_STD_MAX
+        obs = 10 * torch.randn(1000, 3)
+        actions, logp = actor.sample(obs)
+        mean, log_std = actor(obs)
+    assert torch.isfinite(logp).all()
+    assert torch.allclose(log_std, torch.full_like(log_std, float(sac.LOG_STD_MAX)))
+    assert (actions[:, 0].abs() <= 2).all() and ((actions[:, 1] >= 0) & (actions[:, 1] <= 1)).all()
+    expected = torch.tensor([0.0, 0.5]) + torch.tensor([2.0, 0.5]) * torch.tanh(mean)
+    torch.testing.assert_close(actor.deterministic(obs), expected)
+
+
+# ---------------------------------------------------------------- 2. no bogus transitions
+class Recorder(gym.Wrapper):
+    """Logs every real env step as (obs, action, reward, next_obs, terminated, truncated)."""
+
+    steps = []
+
+    def reset(self, **kw):
+        self.last_obs, info = self.env.reset(**kw)
+        return self.last_obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        Recorder.steps.append((self.last_obs.copy(), np.array(action), reward, obs.copy(), terminated, truncated))
+        self.last_obs = obs
+        return obs, reward, terminated, truncated, info
+
+
+def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_observation(monkeypatch):
+    real_make, real_make_env = gym.make, sac.make_env
+    # a short time limit so that both truncations and (random-policy) terminations happen often
+    monkeypatch.setattr(gym, "make", lambda env_id, **kw: real_make(env_id, max_episode_steps=6, **kw))
+    monkeypatch.setattr(sac, "make_env", lambda env_id, render_mode=None: Recorder(real_make_env(env_id)))
+    Recorder.steps = []
+    envs = sac.make_vector_env("InvertedPendulum-v5", 2)
+    envs.action_space.seed(0)
+    torch.manual_seed(0)
+    actor = sac.Actor(4, envs.single_action_space, 16)
+    buffer = sac.ReplayBuffer(10_000, 4, 1, "cpu")
+    obs, _ = envs.reset(seed=0)
+    episodes = []
+    for t in range(300):  # random actions first, then the policy's, as in training
+        if t < 150:
+            actions = envs.action_space.sample()
+        else:
+            with torch.inference_mode():
+                actions = actor.sample(torch.as_tensor(obs))[0].numpy()
+        obs, done = sac.env_step(envs, buffer, obs, actions)
+        episodes += done
+
+    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in Recorder.steps}
+    assert len(Recorder.steps) == len(buffer) == 600  # the vector env took no step that was not stored
+    truncations = terminations = 0
+    for obs, act, rew, nxt, term in zip(*(field[: len(buffer)] for field in buffer.fields())):
+        key = (obs.numpy().tobytes(), nxt.numpy().tobytes())
+        assert key in recorded, "a stored transition is not a real env step (reset observation as s')"
+        action, reward, terminated, truncated = recorded[key]
+        assert np.allclose(act.numpy(), action)
+        assert rew.item() == pytest.approx(reward) and term.item() == float(terminated)
+        truncations += truncated and not terminated
+        terminations += terminated
+    assert truncations >= 20 and terminations >= 20, (truncations, terminations)
+    assert len(episodes) == truncations + terminations and all(length <= 6 for _, length in episodes)
+
+
+def test_replay_buffer_is_fifo_and_samples_only_filled_rows():
+    buffer = sac.ReplayBuffer(5, 1, 1, "cpu")
+    for start in (0, 3, 6):
+        x = np.arange(start, start + 3, dtype=np.float32)
+        buffer.add(x[:, None], x[:, None], x, x[:, None], x)
+    assert len(buffer) == 5
+    assert sorted(buffer.rewards.tolist()) == [4.0, 5.0, 6.0, 7.0, 8.0]  # the oldest four were overwritten
+    small = sac.ReplayBuffer(100, 1, 1, "cpu")
+    small.add(np.ones((3, 1)), np.ones((3, 1)), np.full(3, 7.0), np.ones((3, 1)), np.zeros(3))
+    torch.manual_seed(0)
+    assert small.sample(50)[2].tolist() == [7.0] * 50  # never a row that was not written
+
+
+# ---------------------------------------------------------------- 3. targets and Polyak
+def test_targets_take_the_min_of_the_target_critics_bootstrap_truncations_and_not_terminations():
+    _, fast, _ = plain_and_fast()
+    with torch.no_grad():
+        fast.qf_target.weights[-1][1].mul_(3.0)  # make the two target critics disagree
+    final_obs, reset_obs = torch.randn(1, 5), torch.randn(1, 5)
+    # rows: truncated (s' = the true final observation, terminated = 0), terminated, and the same
+    # truncated step had s' wrongly been the reset observation
+    next_obs = torch.cat([final_obs, final_obs, reset_obs])
+    rewards, terminations, alpha = torch.tensor([1.0, 1.0, 1.0]), torch.tensor([0.0, 1.0, 0.0]), torch.tensor(0.3)
+    torch.manual_seed(3)
+    y = sac.soft_q_targets(fast.qf_target, fast.actor, next_obs, rewards, terminations, 0.9, alpha)
+    torch.manual_seed(3)
+    with torch.no_grad():
+        next_actions, logp = fast.actor.sample(next_obs)
+        q = fast.qf_target(next_obs, next_actions)
+        q_online = fast.qf(next_obs, next_actions)
+    assert not torch.allclose(q[0], q[1]) and not torch.allclose(q, q_online)
+    expected = 1.0 + 0.9 * (torch.minimum(q[0], q[1]) - alpha * logp)
+    torch.testing.assert_close(y[[0, 2]], expected[[0, 2]])
+    assert y[1].item() == 1.0  # termination: the reward alone
+    assert abs(y[0] - y[2]) > 1e-3  # bootstrapping from the reset observation would give another target
+
+
+def test_polyak_update_moves_every_target_tensor_by_tau():
+    _, fast, _ = plain_and_fast()
+    with torch.no_grad():
+        for p in fast.qf.parameters():
+            p.add_(torch.randn_like(p))
+    online = [p.clone() for p in fast.qf.parameters()]
+    before = [p.clone() for p in fast.qf_target.parameters()]
+    sac.polyak_update(fast.qf, fast.qf_target, 0.005)
+    for new, old, theta, now in zip(fast.qf_target.parameters(), before, online, fast.qf.parameters()):
+        torch.testing.assert_close(new, 0.005 * theta + 0.995 * old)
+        assert torch.equal(now, theta)  # the online critics are left alone
+    assert not any(p.requires_grad for p in fast.qf_target.parameters())
+
+
+# ---------------------------------------------------------------- 4. the batched twin critic and the fast update
+def test_twin_critic_computes_exactly_two_separate_critics_values_and_gradients():
+    plain, fast, _ = plain_and_fast()
+    obs, actions = torch.randn(64, 5), torch.randn(64, 2)
+    separate = [net(torch.cat([obs, actions], 1)).view(-1) for net in (plain.qf1, plain.qf2)]
+    twin = fast.qf(obs, actions)
+    assert twin.shape == (2, 64)
+    torch.testing.assert_close(twin, torch.stack(separate), rtol=1e-6, atol=1e-6)
+    (separate[0] ** 2 + separate[1] * 3).sum().backward()
+    (twin[0] ** 2 + twin[1] * 3).sum().backward()
+    for k, net in enumerate((plain.qf1, plain.qf2)):
+        linears = [m for m in net if isinstance(m, torch.nn.Linear)]
+        for layer, lin in enumerate(linears):
+            torch.testing.assert_close(fast.qf.weights[layer].grad[k], lin.weight.grad.T, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(fast.qf.biases[layer].grad[k, 0], lin.bias.grad, rtol=1e-5, atol=1e-6)
+
+
+def test_fast_update_gives_the_same_weights_as_the_plain_cleanrl_update():
+    """Batched critic, fused Adam, foreach Polyak, no critic grads in the actor step: the same update."""
+    plain, fast, args = plain_and_fast()
+    initial = {name: [p.clone() for p in getattr(fast, name).parameters()] for name in ("actor", "qf", "qf_target")}
+    for step in range(6):
+        batch = random_batch(seed=step)
+        torch.manual_seed(100 + step)
+        sac_speed.plain_update(plain, batch, step % 2 == 0, True, args)
+        torch.manual_seed(100 + step)
+        out = sac.update(fast, batch, step % 2 == 0, True, args)
+    reference = sac.make_learner(5, box([-2.0] * 2, [2.0] * 2), args, torch.device("cpu"))
+    sac_speed.copy_plain_into(plain, reference)
+    for name, before in initial.items():
+        ours, theirs = getattr(fast, name).parameters(), getattr(reference, name).parameters()
+        for p, q, p0 in zip(ours, theirs, before):
+            torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5)
+        assert sum((p - p0).abs().max() for p, p0 in zip(getattr(fast, name).parameters(), before)) > 1e-4
+    assert fast.log_alpha.item() == pytest.approx(plain.log_alpha.item(), abs=1e-6)
+    assert fast.log_alpha.item() < 0 and fast.alpha.item() == pytest.approx(math.exp(fast.log_alpha.item()))
+    assert set(out) == {"qf_a_values", "qf_losses"}  # the last step (odd) updated the critics only
+
+
+def test_delayed_policy_updates_count_as_cleanrl(in_tmp):
+    # updates at global steps 101..299 (199 critic steps); at the 99 even ones (102..298), 2 actor and 2 alpha steps each
+    out = run()
+    steps = lambda opt: next(iter(opt.state.values()))["step"].item()
+    L = out.learner
+    assert (steps(L.q_optimizer), steps(L.actor_optimizer), steps(L.a_optimizer)) == (199, 198, 198)
+    out = run("--no-autotune", "--alpha", "0.1", "--policy-frequency", "3")
+    assert steps(out.learner.actor_optimizer) == 66 * 3  # at 102, 105, ..., 297: 66 policy updates of 3 steps
+    assert out.learner.a_optimizer is None and out.learner.alpha.item() == pytest.approx(0.1)
+
+
+# ---------------------------------------------------------------- 5. runs on MuJoCo and DM-Control
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "dm_control/cartpole-swingup-v0", "dm_control/dog-stand-v0"])
+def test_runs_and_logs_cleanrl_keys(in_tmp, env_id):
+    out = run("--env-id", env_id, "--total-timesteps", "310")
+    scalars = read_scalars(out.run_dir)
+    assert LOSS_KEYS <= set(scalars)
+    assert [s for s, _ in scalars["losses/qf_loss"]] == [150, 200, 250, 300]  # every --log-every after warm-up
+    assert [s for s, _ in scalars["eval/episodic_return"]] == [200, 310]  # every --eval-every, and at the end
+    assert all(math.isfinite(v) for tag in LOSS_KEYS for _, v in scalars[tag])
+    assert len(out.buffer) == 310 and out.buffer.capacity == 310
+    if env_id == "Hopper-v5":
+        steps = [step for step, _ in scalars["charts/episodic_return"]]  # random Hopper falls within dozens of steps
+        assert len(steps) > 5 and steps == sorted(steps) and steps[-1] <= 310
+
+
+def test_two_envs_take_one_update_per_vector_step(in_tmp):
+    out = run("--num-envs", "2", "--total-timesteps", "400")
+    assert len(out.buffer) == 400
+    # vector steps 0..199 at global steps 0, 2, ..., 398; updates from global step 102: 149 of them
+    assert next(iter(out.learner.q_optimizer.state.values()))["step"].item() == 149
+
+
+def test_evaluation_follows_the_ppo_plus_protocol(monkeypatch):
+    seeds = []
+    env = sac.make_env("Pendulum-v1")
+    real_reset = env.reset
+    monkeypatch.setattr(env, "reset", lambda seed=None, **kw: seeds.append(seed) or real_reset(seed=seed, **kw))
+    torch.manual_seed(0)
+    actor = sac.Actor(3, env.action_space, 16)
+    returns = sac.evaluate(actor, env, 3, seed=5, device="cpu")
+    assert seeds == [10_005, 10_006, 10_007] and sac.EVAL_SEED_OFFSET == 10_000
+    assert returns == sac.evaluate(actor, env, 3, seed=5, device="cpu")  # deterministic: tanh(mean)
+    assert len(set(returns)) == 3  # three different start states
+
+
+# ---------------------------------------------------------------- 6. learning
+LEARN = ["--env-id", "Pendulum-v1", "--hidden-size", "64", "--batch-size", "128", "--learning-starts", "500",
+         "--total-timesteps", "4000", "--eval-every", "500", "--eval-episodes", "3", "--no-progress-bar", "--no-cuda"]
+
+
+def test_learns_pendulum(in_tmp):
+    """Seeded short run: the deterministic policy must swing up and hold (return >= -300). Checked by hand: this
+    run's evaluations go -976 (500 steps) ... -1725 ... -175 (3000), -128, -127; with the actor loss sign-flipped
+    they stay at -1108 from 1000 steps on."""
+    out = sac.main(LEARN)
+    assert max(ret for _, ret in out.eval_history) >= -300, out.eval_history
+
+
+# ---------------------------------------------------------------- 7. determinism
+def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
+    runs = []
+    for k in range(2):
+        (tmp_path / str(k)).mkdir()
+        monkeypatch.chdir(tmp_path / str(k))
+        runs.append(read_scalars(tmp_path / str(k) / run("--seed", "3").run_dir))
+    timing = lambda tag: tag.startswith("charts/SPS")
+    a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
+    assert a.keys() == b.keys() and len(a) > 10
+    assert a == b
+
+
+# ---------------------------------------------------------------- 8. bad input
+@pytest.mark.parametrize("flags, message", [
+    (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
+    (["--env-id", "CartPole-v1"], "Discrete action space"),
+    (["--learning-starts", "20000"], "must exceed --learning-starts 20000"),
+    (["--buffer-size", "100"], "--buffer-size 100 must hold one batch"),
+    (["--tau", "0"], "--tau must lie in (0, 1]"),
+])
+def test_bad_input_gives_one_clear_error_line(flags, message):
+    proc = subprocess.run([sys.executable, str(ROOT / "sac_continuous.py"), "--total-timesteps", "10000", *flags],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and message in errors[0], proc.stderr
+
+
+# ---------------------------------------------------------------- 9. save, reload, evaluate
+def test_saved_model_reproduces_the_deterministic_eval_return(in_tmp):
+    out = run("--save-model", "--eval-episodes", "3", "--seed", "7")
+    path = f"{out.run_dir}/sac_continuous.cleanrl_model"
+    reloaded = sac.main(["--eval-checkpoint", path, "--eval-episodes", "3", "--seed", "7", "--no-cuda"])
+    assert reloaded.eval_returns == out.eval_returns
+    ckpt = torch.load(path, weights_only=False)
+    assert ckpt["eval_return"] == pytest.approx(np.mean(out.eval_returns)) and ckpt["global_step"] == 300
+    learner, _ = sac.load_checkpoint(path, "cpu")
+    for name in ("qf", "qf_target"):
+        for p, q in zip(getattr(learner, name).parameters(), getattr(out.learner, name).parameters()):
+            assert torch.equal(p, q)
+
+
+def test_missing_checkpoint_is_one_error_line():
+    with pytest.raises(SystemExit, match="^error: cannot load --eval-checkpoint"):
+        sac.main(["--eval-checkpoint", "/nonexistent/model.cleanrl_model", "--no-cuda"])
+
+
+# ---------------------------------------------------------------- video and wandb
+def test_capture_video_writes_mp4(in_tmp):
+    run("--capture-video")
+    videos = list((in_tmp / "videos").rglob("*.mp4"))
+    assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)  # one per evaluation
+
+
+def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
+    run("--track")
+    (wandb_run,) = (in_tmp / "wandb").glob("offline-run-*")
+    (log,) = wandb_run.glob("*.wandb")
+    assert b"eval/episodic_return" in log.read_bytes()
