@@ -30,4 +30,6 @@ def read_scalars(run_dir) -> dict:
 def in_tmp(tmp_path, monkeypatch):
     """Run in a fresh folder so `runs/`, `videos/` and `wandb/` land there."""
     monkeypatch.chdir(tmp_path)
-    return tmp_path
+    yield tmp_path
+    if "wandb" in sys.modules:  # wandb's process-wide state keeps the first run's folder: drop it between tests
+        sys.modules["wandb"].teardown()
