@@ -1,7 +1,10 @@
 import os
+import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,3 +36,71 @@ def in_tmp(tmp_path, monkeypatch):
     yield tmp_path
     if "wandb" in sys.modules:  # wandb's process-wide state keeps the first run's folder: drop it between tests
         sys.modules["wandb"].teardown()
+
+
+def gae_case():
+    """A [T=12, N=2] rollout for GAE tests: env 0 terminates at t=3 and is truncated at t=7, env 1 is truncated at
+    t=2 and terminates at t=9, and the rollout is cut after t=11. Returns r, v, v_next, term, trunc, gamma as NumPy;
+    v_next[t] = v[t+1] inside an episode and an independent V(final or next observation) where the episode ends."""
+    rng = np.random.default_rng(0)
+    T, N, gamma = 12, 2, 0.99
+    r, v, vn = (rng.normal(size=(T, N)) for _ in range(3))
+    term, trunc = np.zeros((T, N)), np.zeros((T, N))
+    term[3, 0], trunc[7, 0], trunc[2, 1], term[9, 1] = 1, 1, 1, 1
+    cut = (term + trunc) > 0
+    cut[-1] = True
+    vn = np.where(cut, vn, np.roll(v, -1, axis=0))  # inside an episode s'_t is s_{t+1}
+    return r, v, vn, term, trunc, gamma
+
+
+def assert_same_seed_gives_identical_metrics(run, tmp_path, monkeypatch, *flags) -> None:
+    """Two runs of run(*flags), each in a fresh folder, write identical scalars, timing scalars excepted."""
+    runs = []
+    for k in range(2):
+        (tmp_path / str(k)).mkdir()
+        monkeypatch.chdir(tmp_path / str(k))
+        runs.append(read_scalars(tmp_path / str(k) / run(*flags).run_dir))
+    timing = lambda tag: tag.startswith("charts/SPS") or tag.startswith("time/")
+    a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
+    assert a.keys() == b.keys() and len(a) > 10
+    assert a == b
+
+
+def assert_one_error_line(script: str, args, message: str) -> None:
+    """`python script *args` exits non-zero with exactly one `error:` line, containing message, and no traceback."""
+    proc = subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and message in errors[0], proc.stderr
+
+
+class Recorder(gym.Wrapper):
+    """Logs every real env step as (obs, action, reward, next_obs, terminated, truncated)."""
+
+    steps = []
+
+    def reset(self, **kw):
+        self.last_obs, info = self.env.reset(**kw)
+        return self.last_obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        Recorder.steps.append((self.last_obs.copy(), np.array(action), reward, obs.copy(), terminated, truncated))
+        self.last_obs = obs
+        return obs, reward, terminated, truncated, info
+
+
+@pytest.fixture
+def record_env_steps(monkeypatch):
+    """record_env_steps(script) makes every env of `script.make_env` a Recorder with a 6-step time limit (so that
+    truncations and, with a random policy, terminations happen often) and returns the list the steps go to."""
+
+    def install(script, max_episode_steps: int = 6):
+        real_make, real_make_env = gym.make, script.make_env
+        monkeypatch.setattr(gym, "make", lambda env_id, **kw: real_make(env_id, max_episode_steps=max_episode_steps, **kw))
+        monkeypatch.setattr(script, "make_env", lambda env_id, render_mode=None: Recorder(real_make_env(env_id)))
+        Recorder.steps = []
+        return Recorder.steps
+
+    return install

@@ -3,8 +3,6 @@ truncations bootstrap from the true final observation), the presets and every Fi
 and DM-Control, learning, determinism, bad input and save/load. Numbers in comments say why a threshold is
 where it is."""
 import math
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
@@ -14,7 +12,7 @@ from gymnasium.wrappers.utils import RunningMeanStd as GymRunningMeanStd
 from torch.distributions import Normal
 
 import ppo_continuous as ppo
-from conftest import ROOT, read_scalars
+from conftest import assert_one_error_line, gae_case, assert_same_seed_gives_identical_metrics, read_scalars
 
 TINY = ["--num-steps", "200", "--total-timesteps", "400", "--update-epochs", "2",
         "--eval-episodes", "1", "--eval-every", "200", "--no-progress-bar", "--no-cuda"]
@@ -65,14 +63,7 @@ def reference_gae(r, v, v_next, term, trunc, gamma, lam):
 
 
 def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_cut():
-    rng = np.random.default_rng(0)
-    T, N, gamma = 12, 2, 0.99
-    r, v, vn = (rng.normal(size=(T, N)) for _ in range(3))
-    term, trunc = np.zeros((T, N)), np.zeros((T, N))
-    term[3, 0], trunc[7, 0], trunc[2, 1], term[9, 1] = 1, 1, 1, 1
-    cut = (term + trunc) > 0
-    cut[-1] = True
-    vn = np.where(cut, vn, np.roll(v, -1, axis=0))  # inside an episode s'_t is s_{t+1}
+    r, v, vn, term, trunc, gamma = gae_case()
     as_t = lambda x: torch.tensor(x, dtype=torch.float64)
     for lam in (0.0, 0.7, 0.95, 1.0):
         adv, ret = ppo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, lam)
@@ -174,22 +165,6 @@ def test_reward_normaliser_scales_by_the_std_of_the_discounted_return_restarted_
 
 
 # ---------------------------------------------------------------- 3. no bogus transitions, the truncation bootstrap
-class Recorder(gym.Wrapper):
-    """Logs every real env step as (obs, action, reward, next_obs, terminated, truncated)."""
-
-    steps = []
-
-    def reset(self, **kw):
-        self.last_obs, info = self.env.reset(**kw)
-        return self.last_obs, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        Recorder.steps.append((self.last_obs.copy(), np.array(action), reward, obs.copy(), terminated, truncated))
-        self.last_obs = obs
-        return obs, reward, terminated, truncated, info
-
-
 class LoggingObsNormalizer(ppo.ObsNormalizer):
     """Records each normalize() call: (input, mean, var, output)."""
 
@@ -203,11 +178,8 @@ class LoggingObsNormalizer(ppo.ObsNormalizer):
         return out
 
 
-def test_batch_holds_only_real_transitions_and_truncations_keep_the_final_observation(monkeypatch):
-    short_episodes(monkeypatch)
-    real_make_env = ppo.make_env
-    monkeypatch.setattr(ppo, "make_env", lambda env_id, render_mode=None: Recorder(real_make_env(env_id)))
-    Recorder.steps = []
+def test_batch_holds_only_real_transitions_and_truncations_keep_the_final_observation(record_env_steps):
+    steps = record_env_steps(ppo)
     envs = ppo.make_vector_env("InvertedPendulum-v5", 2)
     torch.manual_seed(0)
     actor = ppo.Actor(4, envs.single_action_space, 16, layer_norm=False)
@@ -221,8 +193,8 @@ def test_batch_holds_only_real_transitions_and_truncations_keep_the_final_observ
         batches.append({k: v.reshape(200, *v.shape[2:]) for k, v in D.items()})
     flat = {k: torch.cat([b[k] for b in batches]) for k in batches[0]}
 
-    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in Recorder.steps}
-    assert len(Recorder.steps) == len(flat["obs"]) == 600  # the vector env took no step that was not stored
+    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in steps}
+    assert len(steps) == len(flat["obs"]) == 600  # the vector env took no step that was not stored
     truncations = terminations = clipped = 0
     for obs, act, rew, nxt, term, done in zip(*(flat[k] for k in ("obs", "actions", "rewards", "next_obs",
                                                                   "terminations", "dones"))):
@@ -381,15 +353,7 @@ def test_learns_inverted_pendulum(in_tmp):
 
 # ---------------------------------------------------------------- 7. determinism
 def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
-    runs = []
-    for k in range(2):
-        (tmp_path / str(k)).mkdir()
-        monkeypatch.chdir(tmp_path / str(k))
-        runs.append(read_scalars(tmp_path / str(k) / run("--seed", "3", "--total-timesteps", "600").run_dir))
-    timing = lambda tag: tag == "charts/SPS" or tag.startswith("time/")
-    a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
-    assert a.keys() == b.keys() and len(a) > 10
-    assert a == b
+    assert_same_seed_gives_identical_metrics(run, tmp_path, monkeypatch, "--seed", "3", "--total-timesteps", "600")
 
 
 # ---------------------------------------------------------------- 8. bad input
@@ -402,12 +366,7 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
     (["--num-minibatches", "0"], "--minibatch-size, --num-minibatches and --num-envs must be positive"),
 ])
 def test_bad_input_gives_one_clear_error_line(flags, message):
-    proc = subprocess.run([sys.executable, str(ROOT / "ppo_continuous.py"), *flags, "--total-timesteps", "10000"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and message in errors[0], proc.stderr
+    assert_one_error_line("ppo_continuous.py", [*flags, "--total-timesteps", "10000"], message)
 
 
 # ---------------------------------------------------------------- 9. save, reload, evaluate with frozen normalisers

@@ -2,8 +2,6 @@
 transitions, truncation bootstraps), every ablation flag, runs on MuJoCo and DM-Control, learning,
 determinism, bad input and save/load. Numbers in comments say why a threshold is where it is."""
 import math
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
@@ -12,7 +10,7 @@ import torch
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
 
 import ppo_plus_continuous as ppo
-from conftest import ROOT, read_scalars
+from conftest import assert_one_error_line, assert_same_seed_gives_identical_metrics, read_scalars
 
 TINY = ["--num-steps", "200", "--minibatch-size", "50", "--buffer-size", "400", "--total-timesteps", "400",
         "--update-epochs", "2", "--eval-episodes", "1", "--eval-every", "200", "--num-action-samples", "2",
@@ -71,28 +69,8 @@ def test_log_prob_equals_torch_tanh_transformed_normal_with_rescaling():
 
 
 # ---------------------------------------------------------------- 2. no bogus transitions
-class Recorder(gym.Wrapper):
-    """Logs every real env step as (obs, action, reward, next_obs, terminated, truncated)."""
-
-    steps = []
-
-    def reset(self, **kw):
-        self.last_obs, info = self.env.reset(**kw)
-        return self.last_obs, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        Recorder.steps.append((self.last_obs.copy(), np.array(action), reward, obs.copy(), terminated, truncated))
-        self.last_obs = obs
-        return obs, reward, terminated, truncated, info
-
-
-def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_observation(monkeypatch):
-    real_make, real_make_env = gym.make, ppo.make_env
-    # a short time limit so that both truncations and (random-policy) terminations happen often
-    monkeypatch.setattr(gym, "make", lambda env_id, **kw: real_make(env_id, max_episode_steps=6, **kw))
-    monkeypatch.setattr(ppo, "make_env", lambda env_id, render_mode=None: Recorder(real_make_env(env_id)))
-    Recorder.steps = []
+def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_observation(record_env_steps):
+    steps = record_env_steps(ppo)
     envs = ppo.make_vector_env("InvertedPendulum-v5", 2)
     torch.manual_seed(0)
     actor = ppo.Actor(4, envs.single_action_space, 16, layer_norm=True, bounded=True)
@@ -103,8 +81,8 @@ def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_obser
         flat = {k: v.reshape(200, *v.shape[2:]) for k, v in D.items()}
         buffer.add(flat["obs"], flat["actions"], flat["rewards"], flat["next_obs"], flat["terminations"])
 
-    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in Recorder.steps}
-    assert len(Recorder.steps) == len(buffer) == 600  # the vector env took no step that was not stored
+    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in steps}
+    assert len(steps) == len(buffer) == 600  # the vector env took no step that was not stored
     truncations = terminations = 0
     for obs, act, rew, nxt, term in zip(*(field[: len(buffer)] for field in buffer.fields())):
         key = (obs.numpy().tobytes(), nxt.numpy().tobytes())
@@ -284,15 +262,7 @@ def test_learns_inverted_pendulum(in_tmp):
 
 # ---------------------------------------------------------------- 7. determinism
 def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
-    runs = []
-    for k in range(2):
-        (tmp_path / str(k)).mkdir()
-        monkeypatch.chdir(tmp_path / str(k))
-        runs.append(read_scalars(tmp_path / str(k) / run("--seed", "3", "--total-timesteps", "600").run_dir))
-    timing = lambda tag: tag == "charts/SPS" or tag.startswith("time/")
-    a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
-    assert a.keys() == b.keys() and len(a) > 10
-    assert a == b
+    assert_same_seed_gives_identical_metrics(run, tmp_path, monkeypatch, "--seed", "3", "--total-timesteps", "600")
 
 
 # ---------------------------------------------------------------- 8. bad input
@@ -304,12 +274,7 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
     (["--min-target", "--num-critics", "1"], "--min-target needs"),
 ])
 def test_bad_input_gives_one_clear_error_line(flags, message):
-    proc = subprocess.run([sys.executable, str(ROOT / "ppo_plus_continuous.py"), *flags, "--total-timesteps", "10000"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and message in errors[0], proc.stderr
+    assert_one_error_line("ppo_plus_continuous.py", [*flags, "--total-timesteps", "10000"], message)
 
 
 # ---------------------------------------------------------------- 9. save, reload, evaluate

@@ -3,7 +3,6 @@ critic and the fast update against a plain CleanRL-shaped one, the data path (no
 bootstraps), delayed policy updates, runs on MuJoCo and DM-Control, learning, determinism, bad input, save/load.
 Numbers in comments say why a threshold is where it is."""
 import math
-import subprocess
 import sys
 
 import gymnasium as gym
@@ -13,7 +12,7 @@ import torch
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
 
 import sac_continuous as sac
-from conftest import ROOT, read_scalars
+from conftest import ROOT, assert_one_error_line, assert_same_seed_gives_identical_metrics, read_scalars
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import sac_speed  # noqa: E402  (the plain CleanRL-shaped update the benchmark times)
@@ -95,28 +94,8 @@ def test_actor_samples_inside_the_bounds_with_clamped_log_std_and_tanh_mean_eval
 
 
 # ---------------------------------------------------------------- 2. no bogus transitions
-class Recorder(gym.Wrapper):
-    """Logs every real env step as (obs, action, reward, next_obs, terminated, truncated)."""
-
-    steps = []
-
-    def reset(self, **kw):
-        self.last_obs, info = self.env.reset(**kw)
-        return self.last_obs, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        Recorder.steps.append((self.last_obs.copy(), np.array(action), reward, obs.copy(), terminated, truncated))
-        self.last_obs = obs
-        return obs, reward, terminated, truncated, info
-
-
-def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_observation(monkeypatch):
-    real_make, real_make_env = gym.make, sac.make_env
-    # a short time limit so that both truncations and (random-policy) terminations happen often
-    monkeypatch.setattr(gym, "make", lambda env_id, **kw: real_make(env_id, max_episode_steps=6, **kw))
-    monkeypatch.setattr(sac, "make_env", lambda env_id, render_mode=None: Recorder(real_make_env(env_id)))
-    Recorder.steps = []
+def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_observation(record_env_steps):
+    steps = record_env_steps(sac)
     envs = sac.make_vector_env("InvertedPendulum-v5", 2)
     envs.action_space.seed(0)
     torch.manual_seed(0)
@@ -133,8 +112,8 @@ def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_obser
         obs, done = sac.env_step(envs, buffer, obs, actions)
         episodes += done
 
-    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in Recorder.steps}
-    assert len(Recorder.steps) == len(buffer) == 600  # the vector env took no step that was not stored
+    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in steps}
+    assert len(steps) == len(buffer) == 600  # the vector env took no step that was not stored
     truncations = terminations = 0
     for obs, act, rew, nxt, term in zip(*(field[: len(buffer)] for field in buffer.fields())):
         key = (obs.numpy().tobytes(), nxt.numpy().tobytes())
@@ -299,15 +278,7 @@ def test_learns_pendulum(in_tmp):
 
 # ---------------------------------------------------------------- 7. determinism
 def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
-    runs = []
-    for k in range(2):
-        (tmp_path / str(k)).mkdir()
-        monkeypatch.chdir(tmp_path / str(k))
-        runs.append(read_scalars(tmp_path / str(k) / run("--seed", "3").run_dir))
-    timing = lambda tag: tag.startswith("charts/SPS")
-    a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
-    assert a.keys() == b.keys() and len(a) > 10
-    assert a == b
+    assert_same_seed_gives_identical_metrics(run, tmp_path, monkeypatch, "--seed", "3")
 
 
 # ---------------------------------------------------------------- 8. bad input
@@ -319,12 +290,7 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
     (["--tau", "0"], "--tau must lie in (0, 1]"),
 ])
 def test_bad_input_gives_one_clear_error_line(flags, message):
-    proc = subprocess.run([sys.executable, str(ROOT / "sac_continuous.py"), "--total-timesteps", "10000", *flags],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and message in errors[0], proc.stderr
+    assert_one_error_line("sac_continuous.py", ["--total-timesteps", "10000", *flags], message)
 
 
 # ---------------------------------------------------------------- 9. save, reload, evaluate

@@ -4,8 +4,6 @@ true final observation), the normaliser, runs on MuJoCo and DM-Control, learning
 Numbers in comments say why a threshold is where it is."""
 import copy
 import math
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
@@ -15,7 +13,7 @@ from torch.distributions import Normal, kl_divergence
 from torch.nn.utils import parameters_to_vector
 
 import trpo_continuous as trpo
-from conftest import ROOT, read_scalars
+from conftest import assert_one_error_line, gae_case, assert_same_seed_gives_identical_metrics, read_scalars
 
 TINY = ["--num-steps", "256", "--minibatch-size", "64", "--total-timesteps", "512", "--vf-epochs", "2",
         "--eval-episodes", "1", "--eval-every", "256", "--hidden-size", "16", "--no-progress-bar", "--no-cuda"]
@@ -178,14 +176,7 @@ def reference_gae(r, v, v_next, term, trunc, gamma, lam):
 
 
 def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_cut():
-    rng = np.random.default_rng(0)
-    T, N, gamma = 12, 2, 0.99
-    r, v, vn = (rng.normal(size=(T, N)) for _ in range(3))
-    term, trunc = np.zeros((T, N)), np.zeros((T, N))
-    term[3, 0], trunc[7, 0], trunc[2, 1], term[9, 1] = 1, 1, 1, 1
-    cut = (term + trunc) > 0
-    cut[-1] = True
-    vn = np.where(cut, vn, np.roll(v, -1, axis=0))  # inside an episode s'_t is s_{t+1}
+    r, v, vn, term, trunc, gamma = gae_case()
     as_t = lambda x: torch.tensor(x, dtype=torch.float64)
     for lam in (0.0, 0.5, 0.95, 1.0):
         ours = trpo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, lam)
@@ -196,28 +187,8 @@ def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_
     assert ours[3, 0].item() == pytest.approx(r[3, 0] - v[3, 0])  # termination: no bootstrap
 
 
-class Recorder(gym.Wrapper):
-    """Logs every real env step as (obs, action, reward, next_obs, terminated, truncated)."""
-
-    steps = []
-
-    def reset(self, **kw):
-        self.last_obs, info = self.env.reset(**kw)
-        return self.last_obs, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        Recorder.steps.append((self.last_obs.copy(), np.array(action), reward, obs.copy(), terminated, truncated))
-        self.last_obs = obs
-        return obs, reward, terminated, truncated, info
-
-
-def test_rollouts_hold_only_real_transitions_and_truncations_bootstrap_from_the_final_observation(monkeypatch):
-    real_make, real_make_env = gym.make, trpo.make_env
-    # a short time limit so that both truncations and (random-policy) terminations happen often
-    monkeypatch.setattr(gym, "make", lambda env_id, **kw: real_make(env_id, max_episode_steps=6, **kw))
-    monkeypatch.setattr(trpo, "make_env", lambda env_id, render_mode=None: Recorder(real_make_env(env_id)))
-    Recorder.steps = []
+def test_rollouts_hold_only_real_transitions_and_truncations_bootstrap_from_the_final_observation(record_env_steps):
+    steps = record_env_steps(trpo)
     envs = trpo.make_vector_env("InvertedPendulum-v5", 2)
     torch.manual_seed(0)
     actor, critic = trpo.Actor(4, envs.single_action_space, 16), trpo.Critic(4, 16)
@@ -229,8 +200,8 @@ def test_rollouts_hold_only_real_transitions_and_truncations_bootstrap_from_the_
         D, next_obs, episodes = trpo.collect_rollout(envs, actor, identity, next_obs, 100, "cpu")
         rollouts.append(D)
 
-    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in Recorder.steps}
-    assert len(Recorder.steps) == 600  # the vector env took no step that was not stored
+    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in steps}
+    assert len(steps) == 600  # the vector env took no step that was not stored
     truncations = terminations = 0
     for D in rollouts:
         for obs, u, rew, nxt, term, done in zip(*(D[k].reshape(200, -1) for k in
@@ -337,15 +308,7 @@ def test_learns_inverted_pendulum(in_tmp):
 
 # ---------------------------------------------------------------- 6. determinism
 def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
-    runs = []
-    for k in range(2):
-        (tmp_path / str(k)).mkdir()
-        monkeypatch.chdir(tmp_path / str(k))
-        runs.append(read_scalars(tmp_path / str(k) / run("--seed", "3").run_dir))
-    timing = lambda tag: tag == "charts/SPS" or tag.startswith("time/")
-    a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
-    assert a.keys() == b.keys() and len(a) > 10
-    assert a == b
+    assert_same_seed_gives_identical_metrics(run, tmp_path, monkeypatch, "--seed", "3")
 
 
 # ---------------------------------------------------------------- 7. bad input
@@ -357,12 +320,7 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
     (["--line-search-shrink", "1.5"], "--line-search-shrink must lie in (0, 1)"),
 ])
 def test_bad_input_gives_one_clear_error_line(flags, message):
-    proc = subprocess.run([sys.executable, str(ROOT / "trpo_continuous.py"), *flags, "--total-timesteps", "10000"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and message in errors[0], proc.stderr
+    assert_one_error_line("trpo_continuous.py", [*flags, "--total-timesteps", "10000"], message)
 
 
 # ---------------------------------------------------------------- 8. save, reload, evaluate
