@@ -126,13 +126,15 @@ def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is built."""
     problems = [
         (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
-        (args.num_steps % args.num_envs != 0, "--num-steps must be divisible by --num-envs"),
+        (args.num_steps % max(args.num_envs, 1) != 0, "--num-steps must be divisible by --num-envs"),
         (args.minibatch_size < 1 or args.num_minibatches < 1 or args.num_envs < 1,
          "--minibatch-size, --num-minibatches and --num-envs must be positive"),
         (args.minibatch_size * args.num_minibatches != args.num_steps,
          f"--num-steps {args.num_steps} is not --num-minibatches {args.num_minibatches} "
          f"minibatches of --minibatch-size {args.minibatch_size}"),
         (args.update_epochs < 1, "--update-epochs must be at least 1"),
+        (args.norm_adv and args.minibatch_size < 2, "--norm-adv needs --minibatch-size 2 or more (the std of one sample)"),
+        (not (args.learning_rate > 0 and args.max_grad_norm > 0), "--learning-rate and --max-grad-norm must be positive"),
         (args.hidden_size < 1, "--hidden-size must be positive"),
         (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
         (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
@@ -437,9 +439,9 @@ def load_checkpoint(path: str, device):
     """Rebuilds the actor, the critic and the observation normaliser from a --save-model file."""
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
-    except (OSError, RuntimeError) as e:
-        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r}: {e}")
-    saved = Args(**ckpt["args"])
+        saved = Args(**ckpt["args"])
+    except Exception as e:  # no such file, not a torch file, or another script's checkpoint
+        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r} as a ppo_continuous.py --save-model file: {e!r}")
     env = make_env(saved.env_id)
     obs_dim = env.observation_space.shape[0]
     actor = Actor(obs_dim, env.action_space, saved.hidden_size, saved.layer_norm).to(device)

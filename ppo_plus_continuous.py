@@ -105,14 +105,17 @@ class Args:
 def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is built."""
     problems = [
+        (args.minibatch_size < 1 or args.num_envs < 1 or args.num_steps < 1,
+         "--minibatch-size, --num-envs and --num-steps must be positive"),
         (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
-        (args.num_steps % args.num_envs != 0, "--num-steps must be divisible by --num-envs"),
-        (args.num_steps % args.minibatch_size != 0,
+        (args.num_steps % max(args.num_envs, 1) != 0, "--num-steps must be divisible by --num-envs"),
+        (args.num_steps % max(args.minibatch_size, 1) != 0,
          f"--num-steps {args.num_steps} is not divisible into minibatches of --minibatch-size {args.minibatch_size}"),
-        (args.minibatch_size < 1 or args.num_envs < 1, "--minibatch-size and --num-envs must be positive"),
         (args.buffer_size < args.num_steps,
          f"--buffer-size {args.buffer_size} must hold at least one rollout (--num-steps {args.num_steps})"),
         (args.num_critics < 1, "--num-critics must be at least 1"),
+        (args.hidden_size < 1, "--hidden-size must be positive"),
+        (not (args.learning_rate > 0 and args.max_grad_norm > 0), "--learning-rate and --max-grad-norm must be positive"),
         (args.min_target and args.num_critics < 2, "--min-target needs --num-critics 2 or more"),
         (args.num_action_samples < 1, "--num-action-samples must be at least 1"),
         (args.update_epochs < 1, "--update-epochs must be at least 1"),
@@ -426,9 +429,9 @@ def load_checkpoint(path: str, device):
     """Rebuilds the actor (and critics) from a --save-model file; returns them with the training args."""
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
-    except (OSError, RuntimeError) as e:
-        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r}: {e}")
-    saved = Args(**ckpt["args"])
+        saved = Args(**ckpt["args"])
+    except Exception as e:  # no such file, not a torch file, or another script's checkpoint
+        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r} as a ppo_plus_continuous.py --save-model file: {e!r}")
     env = make_env(saved.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor = Actor(obs_dim, env.action_space, saved.hidden_size, saved.layer_norm, saved.bounded_actions).to(device)

@@ -86,17 +86,20 @@ class Args:
     eval_episodes: int = 10
     """the number of evaluation episodes"""
     log_every: int = 100
-    """log the losses every this many steps (the only place the update leaves the tensors)"""
+    """log the losses every this many vector steps (the only place the update leaves the tensors)"""
 
 
 def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is built."""
     problems = [
-        (args.total_timesteps <= args.learning_starts,
+        (args.num_envs < 1 or args.batch_size < 1, "--num-envs and --batch-size must be positive"),
+        # updates start once the env steps before a vector step, iteration * num_envs, exceed --learning-starts
+        ((-(-args.total_timesteps // max(args.num_envs, 1)) - 1) * args.num_envs <= args.learning_starts,
          f"--total-timesteps {args.total_timesteps} must exceed --learning-starts {args.learning_starts}: no update would run"),
         (args.learning_starts < 0, "--learning-starts must be non-negative"),
-        (args.num_envs < 1 or args.batch_size < 1, "--num-envs and --batch-size must be positive"),
-        (args.buffer_size < args.batch_size, f"--buffer-size {args.buffer_size} must hold one batch (--batch-size {args.batch_size})"),
+        (args.buffer_size < max(args.batch_size, args.num_envs),
+         f"--buffer-size {args.buffer_size} must hold one batch (--batch-size {args.batch_size}) and one row per env"),
+        (args.hidden_size < 1, "--hidden-size must be positive"),
         (args.policy_frequency < 1 or args.target_network_frequency < 1,
          "--policy-frequency and --target-network-frequency must be at least 1"),
         (not 0.0 < args.tau <= 1.0, "--tau must lie in (0, 1]"),
@@ -406,13 +409,17 @@ def load_checkpoint(path: str, device):
     """Rebuilds the learner from a --save-model file; returns it with the training args."""
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
-    except (OSError, RuntimeError) as e:
-        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r}: {e}")
-    saved = Args(**ckpt["args"])
+        saved = Args(**ckpt["args"])
+    except Exception as e:  # no such file, not a torch file, or another script's checkpoint
+        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r} as a sac_continuous.py --save-model file: {e!r}")
     env = make_env(saved.env_id)
     learner = make_learner(env.observation_space.shape[0], env.action_space, saved, device)
     for name in ("actor", "qf", "qf_target"):
         getattr(learner, name).load_state_dict(ckpt[name])
+    if saved.autotune:  # a fixed --alpha is rebuilt from the saved args
+        with torch.no_grad():
+            learner.log_alpha.copy_(ckpt["log_alpha"])
+        learner.alpha = learner.log_alpha.detach().exp()
     env.close()
     return learner, saved
 

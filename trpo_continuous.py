@@ -72,7 +72,7 @@ class Args:
     line_search_shrink: float = 0.8
     """the factor by which each backtracking step shrinks the step (sb3: line_search_shrinking_factor 0.8)"""
     learning_rate: float = 1e-3
-    """the Adam learning rate of the value network (zoo: 1e-3)"""
+    """the Adam learning rate of the value network (zoo: 1e-3; Adam's eps is torch's 1e-8, sb3's policy uses 1e-5)"""
     vf_epochs: int = 20
     """epochs of value-network minibatch updates per rollout (zoo: n_critic_updates 20)"""
     minibatch_size: int = 128
@@ -100,10 +100,12 @@ class Args:
 def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is built."""
     problems = [
-        (args.num_envs < 1 or args.minibatch_size < 1, "--num-envs and --minibatch-size must be positive"),
+        (args.num_envs < 1 or args.minibatch_size < 1 or args.num_steps < 1,
+         "--num-envs, --minibatch-size and --num-steps must be positive"),
+        (args.norm_adv and args.num_steps < 2, "--norm-adv needs --num-steps 2 or more (the std of one sample)"),
         (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
-        (args.num_steps % args.num_envs != 0, "--num-steps must be divisible by --num-envs"),
-        (args.num_steps % args.minibatch_size != 0,
+        (args.num_steps % max(args.num_envs, 1) != 0, "--num-steps must be divisible by --num-envs"),
+        (args.num_steps % max(args.minibatch_size, 1) != 0,
          f"--num-steps {args.num_steps} is not divisible into minibatches of --minibatch-size {args.minibatch_size}"),
         (not args.target_kl > 0, "--target-kl must be positive"),
         (args.cg_damping < 0, "--cg-damping must be non-negative"),
@@ -319,11 +321,12 @@ def trpo_step(actor: Actor, obs, u, oldlogp, advantages, max_kl: float, damping:
               line_search_steps: int, line_search_shrink: float) -> dict:
     """One natural-gradient trust-region step on a fixed batch, in place on the actor's parameters:
     g = grad of the surrogate (eq. 3), x ~ (F + damping I)^-1 g by CG, full step sqrt(2 delta / x^T (F + damping I) x) x
-    (the step on which the damped quadratic model of the KL reaches delta, eq. 4; as sb3, so with damping the true KL
-    of the full step is below delta), then backtracking by line_search_shrink: the first
+    (the step on which the damped quadratic model of the KL reaches delta, eq. 4, as sb3; the undamped model then
+    lies below delta, the true KL can lie on either side), then backtracking by line_search_shrink: the first
     step with mean KL <= delta and surrogate improvement > 0 is kept; if none is, the parameters are restored
     bit for bit. Returns kl and improvement of the kept step (0 when rejected), steps tried, accepted, the surrogate
-    before the step and full_step_kl, the KL of the untruncated step (delta where the quadratic model is exact)."""
+    before the step and full_step_kl, the KL of the untruncated step (delta where damping is 0 and the quadratic model
+    is exact)."""
     params = list(actor.parameters())
     with torch.no_grad():
         old_mean, old_log_std = actor(obs)
@@ -472,9 +475,9 @@ def load_checkpoint(path: str, device):
     """Rebuilds actor, critic and normaliser (with its saved statistics) from a --save-model file."""
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
-    except (OSError, RuntimeError) as e:
-        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r}: {e}")
-    saved = Args(**ckpt["args"])
+        saved = Args(**ckpt["args"])
+    except Exception as e:  # no such file, not a torch file, or another script's checkpoint
+        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r} as a trpo_continuous.py --save-model file: {e!r}")
     env = make_env(saved.env_id)
     actor, critic, normalizer = build(saved, env.observation_space.shape[0], env.action_space, device)
     env.close()

@@ -364,6 +364,9 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
     (["--minibatch-size", "64", "--num-minibatches", "4"], "is not --num-minibatches 4 minibatches"),
     (["--gae-lambda", "1.5"], "--gae-lambda must lie in [0, 1]"),
     (["--num-minibatches", "0"], "--minibatch-size, --num-minibatches and --num-envs must be positive"),
+    (["--num-envs", "0"], "--minibatch-size, --num-minibatches and --num-envs must be positive"),
+    (["--num-steps", "64", "--minibatch-size", "1"], "--norm-adv needs --minibatch-size 2 or more"),
+    (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
 ])
 def test_bad_input_gives_one_clear_error_line(flags, message):
     assert_one_error_line("ppo_continuous.py", [*flags, "--total-timesteps", "10000"], message)

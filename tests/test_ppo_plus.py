@@ -272,6 +272,8 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
     (["--buffer-size", "0"], "--buffer-size 0 must hold at least one rollout"),
     (["--num-steps", "5001"], "not divisible into minibatches"),
     (["--min-target", "--num-critics", "1"], "--min-target needs"),
+    (["--num-steps", "0"], "--minibatch-size, --num-envs and --num-steps must be positive"),
+    (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
 ])
 def test_bad_input_gives_one_clear_error_line(flags, message):
     assert_one_error_line("ppo_plus_continuous.py", [*flags, "--total-timesteps", "10000"], message)

@@ -288,6 +288,8 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
     (["--learning-starts", "20000"], "must exceed --learning-starts 20000"),
     (["--buffer-size", "100"], "--buffer-size 100 must hold one batch"),
     (["--tau", "0"], "--tau must lie in (0, 1]"),
+    (["--num-envs", "4", "--total-timesteps", "104", "--learning-starts", "100"], "no update would run"),
+    (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
 ])
 def test_bad_input_gives_one_clear_error_line(flags, message):
     assert_one_error_line("sac_continuous.py", ["--total-timesteps", "10000", *flags], message)
@@ -305,6 +307,8 @@ def test_saved_model_reproduces_the_deterministic_eval_return(in_tmp):
     for name in ("qf", "qf_target"):
         for p, q in zip(getattr(learner, name).parameters(), getattr(out.learner, name).parameters()):
             assert torch.equal(p, q)
+    assert out.learner.log_alpha.item() != 0.0  # the temperature was tuned, and it comes back
+    assert torch.equal(learner.log_alpha, out.learner.log_alpha) and torch.equal(learner.alpha, out.learner.alpha)
 
 
 def test_missing_checkpoint_is_one_error_line():

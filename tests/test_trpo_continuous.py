@@ -318,6 +318,8 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
     (["--num-steps", "2000"], "not divisible into minibatches"),
     (["--target-kl", "0"], "--target-kl must be positive"),
     (["--line-search-shrink", "1.5"], "--line-search-shrink must lie in (0, 1)"),
+    (["--num-steps", "0"], "--num-envs, --minibatch-size and --num-steps must be positive"),
+    (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
 ])
 def test_bad_input_gives_one_clear_error_line(flags, message):
     assert_one_error_line("trpo_continuous.py", [*flags, "--total-timesteps", "10000"], message)
