@@ -75,6 +75,21 @@ def assert_one_error_line(script: str, args, message: str) -> None:
     assert len(errors) == 1 and message in errors[0], proc.stderr
 
 
+def assert_one_video_per_evaluation(run, folder, *flags) -> None:
+    """run("--capture-video", *flags) with two evaluations writes two non-empty mp4 files under folder/videos."""
+    run("--capture-video", *flags)
+    videos = list((folder / "videos").rglob("*.mp4"))
+    assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)
+
+
+def offline_wandb_log(run, folder, *flags) -> bytes:
+    """The bytes of the one offline wandb run that run("--track", *flags) writes under folder/wandb."""
+    run("--track", *flags)
+    (wandb_run,) = (folder / "wandb").glob("offline-run-*")
+    (log,) = wandb_run.glob("*.wandb")
+    return log.read_bytes()
+
+
 class Recorder(gym.Wrapper):
     """Logs every real env step as (obs, action, reward, next_obs, terminated, truncated)."""
 

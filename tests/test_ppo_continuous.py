@@ -12,7 +12,14 @@ from gymnasium.wrappers.utils import RunningMeanStd as GymRunningMeanStd
 from torch.distributions import Normal
 
 import ppo_continuous as ppo
-from conftest import assert_one_error_line, gae_case, assert_same_seed_gives_identical_metrics, read_scalars
+from conftest import (
+    assert_one_error_line,
+    assert_one_video_per_evaluation,
+    assert_same_seed_gives_identical_metrics,
+    gae_case,
+    offline_wandb_log,
+    read_scalars,
+)
 
 TINY = ["--num-steps", "200", "--total-timesteps", "400", "--update-epochs", "2",
         "--eval-episodes", "1", "--eval-every", "200", "--no-progress-bar", "--no-cuda"]
@@ -393,14 +400,10 @@ def test_saved_model_restores_the_normaliser_and_reproduces_the_deterministic_ev
 
 
 # ---------------------------------------------------------------- video and wandb
-def test_capture_video_writes_mp4(in_tmp):
-    run("--capture-video", "--env-id", "InvertedPendulum-v5")  # its untrained policy falls within ~40 frames
-    videos = list((in_tmp / "videos").rglob("*.mp4"))
-    assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)  # one per evaluation
+def test_capture_video_writes_one_mp4_per_evaluation(in_tmp):
+    assert_one_video_per_evaluation(run, in_tmp, "--env-id", "InvertedPendulum-v5")  # its untrained policy falls within ~40 frames
 
 
 def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
-    run("--track", "--env-id", "InvertedPendulum-v5")
-    (wandb_run,) = (in_tmp / "wandb").glob("offline-run-*")
-    (log,) = wandb_run.glob("*.wandb")
-    assert b"eval/episodic_return" in log.read_bytes()
+    log = offline_wandb_log(run, in_tmp, "--env-id", "InvertedPendulum-v5")
+    assert b"eval/episodic_return" in log and b"losses/clipfrac" in log

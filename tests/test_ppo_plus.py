@@ -10,7 +10,13 @@ import torch
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
 
 import ppo_plus_continuous as ppo
-from conftest import assert_one_error_line, assert_same_seed_gives_identical_metrics, read_scalars
+from conftest import (
+    assert_one_error_line,
+    assert_one_video_per_evaluation,
+    assert_same_seed_gives_identical_metrics,
+    offline_wandb_log,
+    read_scalars,
+)
 
 TINY = ["--num-steps", "200", "--minibatch-size", "50", "--buffer-size", "400", "--total-timesteps", "400",
         "--update-epochs", "2", "--eval-episodes", "1", "--eval-every", "200", "--num-action-samples", "2",
@@ -289,14 +295,10 @@ def test_saved_model_reproduces_the_deterministic_eval_return(in_tmp):
 
 
 # ---------------------------------------------------------------- video and wandb
-def test_capture_video_writes_mp4(in_tmp):
-    run("--capture-video")
-    videos = list((in_tmp / "videos").rglob("*.mp4"))
-    assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)  # one per evaluation
+def test_capture_video_writes_one_mp4_per_evaluation(in_tmp):
+    assert_one_video_per_evaluation(run, in_tmp)
 
 
 def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
-    run("--track")
-    (wandb_run,) = (in_tmp / "wandb").glob("offline-run-*")
-    (log,) = wandb_run.glob("*.wandb")
-    assert b"eval/episodic_return" in log.read_bytes()
+    log = offline_wandb_log(run, in_tmp)
+    assert b"eval/episodic_return" in log and b"losses/alpha" in log

@@ -13,7 +13,14 @@ from torch.distributions import Normal, kl_divergence
 from torch.nn.utils import parameters_to_vector
 
 import trpo_continuous as trpo
-from conftest import assert_one_error_line, gae_case, assert_same_seed_gives_identical_metrics, read_scalars
+from conftest import (
+    assert_one_error_line,
+    assert_one_video_per_evaluation,
+    assert_same_seed_gives_identical_metrics,
+    gae_case,
+    offline_wandb_log,
+    read_scalars,
+)
 
 TINY = ["--num-steps", "256", "--minibatch-size", "64", "--total-timesteps", "512", "--vf-epochs", "2",
         "--eval-episodes", "1", "--eval-every", "256", "--hidden-size", "16", "--no-progress-bar", "--no-cuda"]
@@ -342,14 +349,10 @@ def test_saved_model_reproduces_the_deterministic_eval_return_with_frozen_normal
 
 
 # ---------------------------------------------------------------- video and wandb
-def test_capture_video_writes_mp4(in_tmp):
-    run("--capture-video")
-    videos = list((in_tmp / "videos").rglob("*.mp4"))
-    assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)  # one per evaluation
+def test_capture_video_writes_one_mp4_per_evaluation(in_tmp):
+    assert_one_video_per_evaluation(run, in_tmp)
 
 
 def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
-    run("--track")
-    (wandb_run,) = (in_tmp / "wandb").glob("offline-run-*")
-    (log,) = wandb_run.glob("*.wandb")
-    assert b"eval/episodic_return" in log.read_bytes() and b"losses/surrogate_improvement" in log.read_bytes()
+    log = offline_wandb_log(run, in_tmp)
+    assert b"eval/episodic_return" in log and b"losses/surrogate_improvement" in log
