@@ -53,6 +53,22 @@ def gae_case():
     return r, v, vn, term, trunc, gamma
 
 
+def reference_gae(r, v, v_next, term, trunc, gamma, lam):
+    """GAE as a per-env loop over the lambda-return in return form, G_t = r_t + gamma (1 - term_t)
+    ((1 - lam) V(s'_t) + lam G_{t+1}), with G_{t+1} = V(s'_t) where the episode ends or the rollout is cut."""
+    T, N = r.shape
+    adv = np.zeros((T, N))
+    for n in range(N):
+        G_next = None
+        for t in reversed(range(T)):
+            cut = term[t, n] or trunc[t, n] or t == T - 1
+            tail = v_next[t, n] if cut else G_next
+            G = r[t, n] + gamma * (1 - term[t, n]) * ((1 - lam) * v_next[t, n] + lam * tail)
+            adv[t, n] = G - v[t, n]
+            G_next = G
+    return adv
+
+
 def assert_same_seed_gives_identical_metrics(run, tmp_path, monkeypatch, *flags) -> None:
     """Two runs of run(*flags), each in a fresh folder, write identical scalars, timing scalars excepted."""
     runs = []
@@ -119,3 +135,24 @@ def record_env_steps(monkeypatch):
         return Recorder.steps
 
     return install
+
+
+def count_real_env_steps(steps, obs, actions, rewards, next_obs, terminations, dones=None, env_action=None):
+    """Checks stored transitions (row k of each tensor) against the Recorder's steps: every row is a real env step
+    (s, s') -- never a reset observation as s' -- with that env action (env_action(actions[k]) where the batch keeps
+    a pre-clipping sample), reward, termination and done, and every env step was stored. Returns the counts of
+    truncations and terminations among them, each at least 20 so that both cases were exercised."""
+    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in steps}
+    assert len(steps) == len(obs)  # the vector env took no step that was not stored
+    truncations = terminated_steps = 0
+    for k in range(len(obs)):
+        key = (obs[k].numpy().tobytes(), next_obs[k].numpy().tobytes())
+        assert key in recorded, "a stored transition is not a real env step (reset observation as s')"
+        action, reward, terminated, truncated = recorded[key]
+        assert np.allclose(np.asarray(actions[k] if env_action is None else env_action(actions[k])), action)
+        assert rewards[k].item() == pytest.approx(reward) and terminations[k].item() == float(terminated)
+        assert dones is None or dones[k].item() == float(terminated or truncated)
+        truncations += truncated and not terminated
+        terminated_steps += terminated
+    assert truncations >= 20 and terminated_steps >= 20, (truncations, terminated_steps)
+    return truncations, terminated_steps

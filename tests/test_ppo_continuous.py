@@ -16,9 +16,11 @@ from conftest import (
     assert_one_error_line,
     assert_one_video_per_evaluation,
     assert_same_seed_gives_identical_metrics,
+    count_real_env_steps,
     gae_case,
     offline_wandb_log,
     read_scalars,
+    reference_gae,
 )
 
 TINY = ["--num-steps", "200", "--total-timesteps", "400", "--update-epochs", "2",
@@ -53,22 +55,6 @@ def short_episodes(monkeypatch, steps=6):
 
 
 # ---------------------------------------------------------------- 1. GAE and the losses
-def reference_gae(r, v, v_next, term, trunc, gamma, lam):
-    """Per-env loop over the lambda-return G_t in return form: G_t = r_t + gamma (1 - term_t) ((1 - lam) V(s'_t)
-    + lam G_{t+1}), with G_{t+1} = V(s'_t) where the episode ends or the rollout is cut."""
-    T, N = r.shape
-    adv = np.zeros((T, N))
-    for n in range(N):
-        G_next = None
-        for t in reversed(range(T)):
-            cut = term[t, n] or trunc[t, n] or t == T - 1
-            tail = v_next[t, n] if cut else G_next
-            G = r[t, n] + gamma * (1 - term[t, n]) * ((1 - lam) * v_next[t, n] + lam * tail)
-            adv[t, n] = G - v[t, n]
-            G_next = G
-    return adv
-
-
 def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_cut():
     r, v, vn, term, trunc, gamma = gae_case()
     as_t = lambda x: torch.tensor(x, dtype=torch.float64)
@@ -200,21 +186,11 @@ def test_batch_holds_only_real_transitions_and_truncations_keep_the_final_observ
         batches.append({k: v.reshape(200, *v.shape[2:]) for k, v in D.items()})
     flat = {k: torch.cat([b[k] for b in batches]) for k in batches[0]}
 
-    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in steps}
-    assert len(steps) == len(flat["obs"]) == 600  # the vector env took no step that was not stored
-    truncations = terminations = clipped = 0
-    for obs, act, rew, nxt, term, done in zip(*(flat[k] for k in ("obs", "actions", "rewards", "next_obs",
-                                                                  "terminations", "dones"))):
-        key = (obs.numpy().tobytes(), nxt.numpy().tobytes())
-        assert key in recorded, "a stored transition is not a real env step (reset observation as s')"
-        action, reward, terminated, truncated = recorded[key]
-        assert np.array_equal(np.clip(act.numpy(), -3, 3), action)  # the env got the clipped sample
-        clipped += not np.array_equal(act.numpy(), action)  # the batch kept the unclipped one
-        assert rew.item() == pytest.approx(reward) and term.item() == float(terminated)
-        assert done.item() == float(terminated or truncated)
-        truncations += truncated and not terminated
-        terminations += terminated
-    assert truncations >= 20 and terminations >= 20 and clipped >= 100, (truncations, terminations, clipped)
+    assert len(flat["obs"]) == 600
+    # the env got the clipped sample, the batch kept the unclipped one
+    count_real_env_steps(steps, *(flat[k] for k in ("obs", "actions", "rewards", "next_obs", "terminations", "dones")),
+                         env_action=lambda a: np.clip(a.numpy(), -3, 3))
+    assert (flat["actions"].abs() > 3).any(-1).sum() >= 100
     assert len(episodes) > 0 and all(length <= 6 for _, length, _ in episodes)
 
 

@@ -14,6 +14,7 @@ from conftest import (
     assert_one_error_line,
     assert_one_video_per_evaluation,
     assert_same_seed_gives_identical_metrics,
+    count_real_env_steps,
     offline_wandb_log,
     read_scalars,
 )
@@ -87,18 +88,8 @@ def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_obser
         flat = {k: v.reshape(200, *v.shape[2:]) for k, v in D.items()}
         buffer.add(flat["obs"], flat["actions"], flat["rewards"], flat["next_obs"], flat["terminations"])
 
-    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in steps}
-    assert len(steps) == len(buffer) == 600  # the vector env took no step that was not stored
-    truncations = terminations = 0
-    for obs, act, rew, nxt, term in zip(*(field[: len(buffer)] for field in buffer.fields())):
-        key = (obs.numpy().tobytes(), nxt.numpy().tobytes())
-        assert key in recorded, "a stored transition is not a real env step (reset observation as s')"
-        action, reward, terminated, truncated = recorded[key]
-        assert np.allclose(actor.env_action(act).numpy(), action)
-        assert rew.item() == pytest.approx(reward) and term.item() == float(terminated)
-        truncations += truncated and not terminated
-        terminations += terminated
-    assert truncations >= 20 and terminations >= 20, (truncations, terminations)
+    assert len(buffer) == 600
+    count_real_env_steps(steps, *(field[: len(buffer)] for field in buffer.fields()), env_action=actor.env_action)
     assert len(episodes) > 0 and all(length <= 6 for _, length, _ in episodes)
 
 

@@ -17,9 +17,11 @@ from conftest import (
     assert_one_error_line,
     assert_one_video_per_evaluation,
     assert_same_seed_gives_identical_metrics,
+    count_real_env_steps,
     gae_case,
     offline_wandb_log,
     read_scalars,
+    reference_gae,
 )
 
 TINY = ["--num-steps", "256", "--minibatch-size", "64", "--total-timesteps", "512", "--vf-epochs", "2",
@@ -166,22 +168,6 @@ def test_the_line_search_backtracks_on_either_criterion():
 
 
 # ---------------------------------------------------------------- 3. GAE, the data path, the normaliser
-def reference_gae(r, v, v_next, term, trunc, gamma, lam):
-    """Per-env loop over the lambda-return G_t = r_t + gamma (1 - term_t) ((1 - lam) V(s'_t) + lam G_{t+1}),
-    with G_{t+1} replaced by V(s'_t) where the episode or the rollout is cut."""
-    T, N = r.shape
-    adv = np.zeros((T, N))
-    for n in range(N):
-        G_next = None
-        for t in reversed(range(T)):
-            cut = term[t, n] or trunc[t, n] or t == T - 1
-            tail = v_next[t, n] if cut else (1 - lam) * v_next[t, n] + lam * G_next
-            G = r[t, n] + gamma * (1 - term[t, n]) * tail
-            adv[t, n] = G - v[t, n]
-            G_next = G
-    return adv
-
-
 def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_cut():
     r, v, vn, term, trunc, gamma = gae_case()
     as_t = lambda x: torch.tensor(x, dtype=torch.float64)
@@ -207,20 +193,10 @@ def test_rollouts_hold_only_real_transitions_and_truncations_bootstrap_from_the_
         D, next_obs, episodes = trpo.collect_rollout(envs, actor, identity, next_obs, 100, "cpu")
         rollouts.append(D)
 
-    recorded = {(o.tobytes(), n.tobytes()): (a, r, te, tr) for o, a, r, n, te, tr in steps}
-    assert len(steps) == 600  # the vector env took no step that was not stored
-    truncations = terminations = 0
+    fields = ("obs", "u", "rewards", "next_obs", "terminations", "dones")
+    count_real_env_steps(steps, *(torch.cat([D[k].reshape(200, *D[k].shape[2:]) for D in rollouts]) for k in fields),
+                         env_action=actor.env_action)
     for D in rollouts:
-        for obs, u, rew, nxt, term, done in zip(*(D[k].reshape(200, -1) for k in
-                                                  ("obs", "u", "rewards", "next_obs", "terminations", "dones"))):
-            key = (obs.numpy().tobytes(), nxt.numpy().tobytes())
-            assert key in recorded, "a stored transition is not a real env step (reset observation as s')"
-            action, reward, terminated, truncated = recorded[key]
-            assert np.allclose(actor.env_action(u).numpy(), action) and np.abs(action).max() <= 3.0
-            assert rew.item() == pytest.approx(reward) and term.item() == float(terminated)
-            assert done.item() == float(terminated or truncated)
-            truncations += truncated and not terminated
-            terminations += terminated
         # V(s'_t) for every non-terminal step is the critic at the stored true next observation
         with torch.no_grad():
             mean, log_std = actor(D["obs"])
@@ -231,7 +207,6 @@ def test_rollouts_hold_only_real_transitions_and_truncations_bootstrap_from_the_
             torch.testing.assert_close(values, critic(D["obs"]))
         truncated_steps = (D["dones"][:-1] == 1) & live[:-1]
         assert not torch.isclose(D["next_obs"][:-1], D["obs"][1:]).all(-1)[truncated_steps].any()  # final != reset obs
-    assert truncations >= 20 and terminations >= 20, (truncations, terminations)
     assert len(episodes) > 0 and all(length <= 6 for _, length, _ in episodes)
 
 
