@@ -1,0 +1,261 @@
+#!/usr/bin/env bash
+# benchmark.sh — seed sweeps of this repo's scripts from the shell: configuration × env × seed, run in
+# parallel on this machine, one log per run, resumable. The presets are the paper's experiments
+# (Figures 1, 4-9); `plot_results.py <out-dir>` draws their curves and tables. Usage: --help.
+set -uo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+
+usage() {
+  cat <<'EOF'
+usage: ./benchmark.sh [--preset NAME | --algos "ALGO ..."] [options] [-- FLAGS for every run]
+
+Runs every (configuration, env, seed) of a sweep as
+  python <script> --exp-name <config> --env-id <env> --seed <seed> --total-timesteps <budget> --no-progress-bar <flags>
+with OMP_NUM_THREADS=1, from inside the output folder, so each run writes its tensorboard events to
+<out>/runs/{env}__{config}__{seed}__{time}/ (the scripts' own layout) and its output to
+<out>/logs/<config>/<env>__<seed>.log. A run that finished leaves <out>/logs/<config>/<env>__<seed>.done and
+is skipped next time, so rerunning the same command resumes a killed or partly failed sweep.
+
+  --preset NAME         one of the paper's experiments (below); --algos, --envs, --seeds narrow or override it
+  --algos "A B ..."     algorithms: ppo_plus ppo trpo sac (with --preset: keep only these algorithms' configs)
+  --envs "E1 E2 ..."    env ids (default: the preset's, or Hopper-v5)
+  --seeds S             "1-5", "1 2 3" or "1,2,3" (default: the preset's seed count, or 1-5)
+  --total-timesteps N   the budget of every run (default: 1M; 5M for Humanoid-v5 and the Dog tasks)
+  --algo-args "A=FLAGS" extra flags for algorithm A only (repeatable; FLAGS are split on spaces)
+  --workers N           runs at once (default: the number of cores); each run uses one thread
+  --out DIR             the sweep folder (default: results/benchmark/<preset>, or results/benchmark/custom)
+  --dry-run             print the commands that would run, run nothing
+  -- FLAGS              everything after -- is passed to every run, after the preset's flags
+
+presets (config: flags)                                              envs                 seeds
+  mujoco           Fig. 4: ppo_plus, ppo, trpo, sac: their defaults       5 MuJoCo-v5 tasks    1-10
+  dog              Fig. 5: ppo_plus, ppo, trpo, sac                       4 Dog tasks          1-10
+  ablations        Fig. 6-7: ppo_plus and ppo_plus-{on-policy-critic, unbounded-actions,
+                   no-entropy, no-layernorm, single-critic, no-gae, min-target}  MuJoCo  1-5
+  lambda           Fig. 9: ppo_plus-lambdaL and ppo-lambdaL, L in 0.0 0.5 0.7 0.95       MuJoCo  1-5
+  buffer           Fig. 8: ppo_plus-bufferB, B in 5000 10000 50000 100000 200000         MuJoCo  1-5
+  ppo-sensitivity  Fig. 1: ppo, ppo-no-reward-norm, ppo-no-obs-norm, ppo-lambda0.0, ppo-lambda0.7  MuJoCo  1-5
+MuJoCo = Hopper-v5 Walker2d-v5 HalfCheetah-v5 Ant-v5 Humanoid-v5;
+Dog = dm_control/dog-stand-v0 dm_control/dog-walk-v0 dm_control/dog-trot-v0 dm_control/dog-run-v0.
+
+examples
+  ./benchmark.sh --algos "ppo_plus ppo sac trpo" --envs "Hopper-v5 Walker2d-v5" --seeds 1-5 --workers 2
+  ./benchmark.sh --preset ablations --envs Hopper-v5 --seeds 1-3 --total-timesteps 200000
+  ./benchmark.sh --preset lambda --dry-run
+  ./benchmark.sh --algos ppo --envs Ant-v5 --out results/benchmark/ppo-ours -- --config ours
+The python that runs the scripts is $PYTHON if set, else the `python` on PATH.
+EOF
+}
+
+die() { echo "error: $*" >&2; exit 2; }
+
+declare -A SCRIPT=([ppo_plus]=ppo_plus_continuous.py [ppo]=ppo_continuous.py [trpo]=trpo_continuous.py
+                   [sac]=sac_continuous.py)
+ALGOS_ALL="ppo_plus ppo trpo sac"
+MUJOCO_ENVS="Hopper-v5 Walker2d-v5 HalfCheetah-v5 Ant-v5 Humanoid-v5"
+DOG_ENVS="dm_control/dog-stand-v0 dm_control/dog-walk-v0 dm_control/dog-trot-v0 dm_control/dog-run-v0"
+
+# the budgets of the authors' setup: 1M env steps, 5M for Humanoid and the Dog tasks
+default_budget() {
+  case "$1" in
+    Humanoid-v5 | dm_control/dog-*) echo 5000000 ;;
+    *) echo 1000000 ;;
+  esac
+}
+
+# preset_configs NAME: one line per configuration, "config|algo|flags"
+preset_configs() {
+  local a l b
+  case "$1" in
+    mujoco | dog) for a in $ALGOS_ALL; do echo "$a|$a|"; done ;;
+    ablations)
+      printf '%s\n' "ppo_plus|ppo_plus|" \
+        "ppo_plus-on-policy-critic|ppo_plus|--no-off-policy-critic" \
+        "ppo_plus-unbounded-actions|ppo_plus|--no-bounded-actions" \
+        "ppo_plus-no-entropy|ppo_plus|--no-entropy" \
+        "ppo_plus-no-layernorm|ppo_plus|--no-layer-norm" \
+        "ppo_plus-single-critic|ppo_plus|--num-critics 1" \
+        "ppo_plus-no-gae|ppo_plus|--gae-lambda 0.0" \
+        "ppo_plus-min-target|ppo_plus|--min-target" ;;
+    lambda) for a in ppo_plus ppo; do for l in 0.0 0.5 0.7 0.95; do echo "$a-lambda$l|$a|--gae-lambda $l"; done; done ;;
+    buffer) for b in 5000 10000 50000 100000 200000; do echo "ppo_plus-buffer$b|ppo_plus|--buffer-size $b"; done ;;
+    ppo-sensitivity)
+      printf '%s\n' "ppo|ppo|" "ppo-no-reward-norm|ppo|--no-norm-reward" "ppo-no-obs-norm|ppo|--no-norm-obs" \
+        "ppo-lambda0.0|ppo|--gae-lambda 0.0" "ppo-lambda0.7|ppo|--gae-lambda 0.7" ;;
+    *) die "unknown --preset '$1' (mujoco, dog, ablations, lambda, buffer, ppo-sensitivity)" ;;
+  esac
+}
+
+parse_seeds() {  # "1-5" | "1 2 3" | "1,2,3" -> "1 2 3 4 5"
+  local s out=() part
+  s="${1//,/ }"
+  for part in $s; do
+    if [[ "$part" =~ ^([0-9]+)-([0-9]+)$ ]]; then
+      ((BASH_REMATCH[1] <= BASH_REMATCH[2])) || die "--seeds range '$part' is empty"
+      out+=($(seq "${BASH_REMATCH[1]}" "${BASH_REMATCH[2]}"))
+    elif [[ "$part" =~ ^[0-9]+$ ]]; then
+      out+=("$part")
+    else
+      die "--seeds takes '1-5', '1 2 3' or '1,2,3', not '$1'"
+    fi
+  done
+  ((${#out[@]})) || die "--seeds is empty"
+  echo "${out[*]}"
+}
+
+# ---- arguments
+PRESET="" ALGOS="" ENVS="" SEEDS="" BUDGET="" WORKERS="" OUT="" DRY_RUN=0
+declare -A ALGO_ARGS=()
+PASSTHROUGH=()
+need() { [[ $# -ge 2 && -n "$2" ]] || die "$1 needs a value"; }
+while [[ $# -gt 0 ]]; do
+  case "$1" in
+    -h | --help) usage; exit 0 ;;
+    --preset) need "$@"; PRESET="$2"; shift 2 ;;
+    --algos) need "$@"; ALGOS="$2"; shift 2 ;;
+    --envs) need "$@"; ENVS="$2"; shift 2 ;;
+    --seeds) need "$@"; SEEDS="$2"; shift 2 ;;
+    --total-timesteps) need "$@"; BUDGET="$2"; shift 2 ;;
+    --workers) need "$@"; WORKERS="$2"; shift 2 ;;
+    --out) need "$@"; OUT="$2"; shift 2 ;;
+    --algo-args)
+      need "$@"; [[ "$2" == *=* ]] || die "--algo-args takes ALGO=FLAGS, e.g. --algo-args 'ppo=--config ours'"
+      ALGO_ARGS["${2%%=*}"]+=" ${2#*=}"; shift 2 ;;
+    --dry-run) DRY_RUN=1; shift ;;
+    --) shift; PASSTHROUGH=("$@"); break ;;
+    *) die "unknown option '$1' (script flags go after --; see --help)" ;;
+  esac
+done
+
+for a in $ALGOS "${!ALGO_ARGS[@]}"; do
+  [[ -n "${SCRIPT[$a]:-}" ]] || die "unknown algorithm '$a' (ppo_plus, ppo, trpo, sac)"
+done
+[[ -n "$PRESET$ALGOS" ]] || die "give --preset NAME or --algos \"ALGO ...\" (see --help)"
+[[ -z "$BUDGET" || "$BUDGET" =~ ^[1-9][0-9]*$ ]] || die "--total-timesteps must be a positive integer, not '$BUDGET'"
+if [[ -z "$WORKERS" ]]; then WORKERS="$(nproc 2>/dev/null || getconf _NPROCESSORS_ONLN 2>/dev/null || echo 1)"; fi
+[[ "$WORKERS" =~ ^[1-9][0-9]*$ ]] || die "--workers must be a positive integer, not '$WORKERS'"
+
+if [[ -n "$PRESET" ]]; then
+  CONFIGS="$(preset_configs "$PRESET")" || exit 2
+  case "$PRESET" in
+    dog) : "${ENVS:=$DOG_ENVS}"; : "${SEEDS:=1-10}" ;;
+    mujoco) : "${ENVS:=$MUJOCO_ENVS}"; : "${SEEDS:=1-10}" ;;
+    *) : "${ENVS:=$MUJOCO_ENVS}"; : "${SEEDS:=1-5}" ;;
+  esac
+  if [[ -n "$ALGOS" ]]; then  # keep the configurations of the named algorithms
+    CONFIGS="$(while IFS='|' read -r name algo flags; do
+      [[ " $ALGOS " == *" $algo "* ]] && echo "$name|$algo|$flags"; done <<<"$CONFIGS")"
+    [[ -n "$CONFIGS" ]] || die "--preset $PRESET has no configuration of --algos '$ALGOS'"
+  fi
+else
+  CONFIGS="$(for a in $ALGOS; do echo "$a|$a|"; done)"
+  : "${ENVS:=Hopper-v5}" "${SEEDS:=1-5}"
+fi
+SEEDS="$(parse_seeds "$SEEDS")" || exit 2
+[[ -n "${ENVS// /}" ]] || die "--envs is empty"
+: "${OUT:=results/benchmark/${PRESET:-custom}}"
+mkdir -p "$OUT" || die "cannot create --out '$OUT'"
+OUT="$(cd "$OUT" && pwd)"
+
+# the interpreter, as an absolute path: runs start inside $OUT
+PY="${PYTHON:-$(command -v python || command -v python3)}"
+[[ -n "$PY" ]] || die "no python on PATH (activate the virtual environment, or set PYTHON)"
+if [[ "$PY" == */* ]]; then PY="$(cd "$(dirname "$PY")" && pwd)/$(basename "$PY")"; fi
+
+# ---- the runs of the sweep: one line per run, "config|env|seed|command"
+RUNS=()
+while IFS='|' read -r name algo flags; do
+  [[ "$name" != *__* ]] || die "configuration name '$name' must not contain '__'"
+  for env in $ENVS; do
+    for seed in $SEEDS; do
+      cmd=("$PY" "$ROOT/${SCRIPT[$algo]}" --exp-name "$name" --env-id "$env" --seed "$seed"
+           --total-timesteps "${BUDGET:-$(default_budget "$env")}" --no-progress-bar
+           $flags ${ALGO_ARGS[$algo]:-} "${PASSTHROUGH[@]}")
+      line="$(printf '%q ' "${cmd[@]}")"
+      RUNS+=("$name|$env|$seed|${line% }")
+    done
+  done
+done <<<"$CONFIGS"
+
+base_of() { echo "$OUT/logs/$1/${2//\//_}__$3"; }           # config env seed -> logs/<config>/<env>__<seed>
+run_dirs_of() { compgen -G "$OUT/runs/${2//\//_}__$1__$3__*"; }  # the run folders a run has written
+
+# a run is done when its marker holds this very command and its run folder exists
+TODO=() SKIPPED=0
+for run in "${RUNS[@]}"; do
+  IFS='|' read -r name env seed cmd <<<"$run"
+  base="$(base_of "$name" "$env" "$seed")"
+  if [[ -f "$base.done" ]] && run_dirs_of "$name" "$env" "$seed" >/dev/null; then
+    if [[ "$(cat "$base.done")" != "$cmd" ]]; then
+      die "$OUT already holds $name $env seed $seed, made by another command ($base.done); use another --out, or delete that run"
+    fi
+    SKIPPED=$((SKIPPED + 1))
+  else
+    TODO+=("$run")
+  fi
+done
+
+if ((DRY_RUN)); then
+  echo "# ${#TODO[@]} runs to do, $SKIPPED already done, in $OUT (each with OMP_NUM_THREADS=1, from that folder; logs in logs/<config>/<env>__<seed>.log)"
+  for run in "${TODO[@]}"; do echo "${run#*|*|*|}"; done
+  exit 0
+fi
+
+# ---- running: at most $WORKERS at once; a failure does not stop the others
+kill_tree() {  # the process first, so it cannot report its children's deaths, then its children
+  local c kids; kids="$(pgrep -P "$1" 2>/dev/null)"
+  kill -TERM "$1" 2>/dev/null
+  for c in $kids; do kill_tree "$c"; done
+}
+on_signal() {
+  trap - INT TERM
+  local j; for j in $(jobs -p); do kill_tree "$j"; done
+  wait
+  echo "benchmark.sh: interrupted; finished runs are kept: the same command resumes the sweep" >&2
+  exit 130
+}
+trap on_signal INT TERM
+
+run_one() {  # index name env seed cmd
+  local i="$1" name="$2" env="$3" seed="$4" cmd="$5" base rc start=$SECONDS d
+  base="$(base_of "$name" "$env" "$seed")"
+  mkdir -p "$(dirname "$base")"
+  rm -f "$base.failed" "$base.done"
+  # an interrupted or failed earlier attempt leaves a partial run folder: remove it, one folder per run
+  while IFS= read -r d; do rm -rf "$d"; done < <(run_dirs_of "$name" "$env" "$seed")
+  echo "[$i/${#TODO[@]}] start $name $env seed $seed"
+  (cd "$OUT" && OMP_NUM_THREADS=1 exec bash -c "$cmd") >"$base.log" 2>&1 </dev/null
+  rc=$?
+  if ((rc == 0)); then
+    printf '%s\n' "$cmd" >"$base.done.tmp" && mv "$base.done.tmp" "$base.done"
+    echo "[$i/${#TODO[@]}] done  $name $env seed $seed ($((SECONDS - start)) s)"
+  else
+    echo "$rc" >"$base.failed"
+    echo "[$i/${#TODO[@]}] FAILED $name $env seed $seed (exit $rc): $base.log"
+  fi
+}
+
+echo "benchmark.sh: ${#TODO[@]} runs to do ($SKIPPED already done) in $OUT, $WORKERS at a time"
+i=0
+for run in "${TODO[@]}"; do
+  IFS='|' read -r name env seed cmd <<<"$run"
+  while (($(jobs -rp | wc -l) >= WORKERS)); do wait -n 2>/dev/null || sleep 0.2; done
+  i=$((i + 1))
+  run_one "$i" "$name" "$env" "$seed" "$cmd" &
+done
+wait
+
+FAILED=()
+for run in "${TODO[@]}"; do
+  IFS='|' read -r name env seed cmd <<<"$run"
+  base="$(base_of "$name" "$env" "$seed")"
+  [[ -f "$base.done" ]] || FAILED+=("$name $env seed $seed (exit $(cat "$base.failed" 2>/dev/null || echo '?')): $base.log")
+done
+echo "benchmark.sh: $((${#TODO[@]} - ${#FAILED[@]})) runs finished, $SKIPPED skipped (already done), ${#FAILED[@]} failed"
+if ((${#FAILED[@]})); then
+  printf '  failed: %s\n' "${FAILED[@]}"
+  echo "rerun the same command to retry only what is missing"
+  exit 1
+fi
+echo "plot them: python plot_results.py $OUT"

@@ -1,0 +1,378 @@
+# Learning curves and final-return tables from the tensorboard runs of the training scripts (and benchmark.sh).
+#
+# Reads:  every run folder `{env}__{exp_name}__{seed}__{time}` (what ppo_plus_continuous.py, ppo_continuous.py,
+#         trpo_continuous.py and sac_continuous.py write under `runs/`) in each DIR, where DIR is either a sweep
+#         directory of benchmark.sh (`results/benchmark/<name>`, whose `runs/` is read and `logs/` ignored) or a
+#         directory of run folders itself; the scalar `--key` (default `eval/episodic_return`).
+# Writes: per DIR, `<name>.png` (one panel per env, one line per exp: mean ± standard error over seeds of the
+#         binned, rolling-mean-smoothed curves) and `<name>.md` (final returns per exp and env, and an aggregate
+#         over envs: IQM of min-max-normalised final returns with a stratified-bootstrap 95% CI, as rliable does),
+#         into `--out-dir` (default: DIR itself). <name> is DIR's name, or the sweep's for a sweep's `runs/`.
+# Usage:  python plot_results.py                                   # ./runs -> runs/runs.{png,md}
+#         python plot_results.py results/benchmark/mujoco results/benchmark/dog --out-dir figures
+#         python plot_results.py runs --key eval/episodic_return --window 1 --bin-size 10000
+import math
+import sys
+import textwrap
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Dict, List, Literal, NamedTuple, Optional, Tuple
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.stats  # noqa: E402
+import tyro  # noqa: E402
+
+
+@dataclass
+class Args:
+    dirs: tyro.conf.Positional[Annotated[List[str], tyro.conf.arg(metavar="[DIR ...]")]] = field(
+        default_factory=lambda: ["runs"])
+    """sweep directories (with a `runs/` inside) or directories of run folders; one figure and one table each"""
+    key: str = "eval/episodic_return"
+    """the tensorboard scalar to plot and tabulate"""
+    window: int = 5
+    """the trailing rolling mean over this many consecutive bins of each run (1: no smoothing)"""
+    bin_size: int = 20000
+    """env steps per bin: a value logged at step s goes to the bin round(s / bin_size) * bin_size (halves up)"""
+    band: Literal["se", "std"] = "se"
+    """the shaded band: standard error over seeds, or their standard deviation (the paper's Figs. 4-5 captions)"""
+    out_dir: Optional[str] = None
+    """where the figures and tables go (default: each DIR itself)"""
+    resamples: int = 10000
+    """the number of bootstrap resamples of the aggregate's 95% confidence interval"""
+    seed: int = 0
+    """seed of the bootstrap"""
+
+
+class RunName(NamedTuple):
+    env: str
+    exp: str
+    seed: int
+    time: int
+
+
+class Run(NamedTuple):
+    name: RunName
+    path: Path
+    steps: np.ndarray  # the raw logged steps of --key, in step order
+    values: np.ndarray  # the raw logged values of --key
+
+
+def warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+# ---------------------------------------------------------------- reading
+def parse_run_name(name: str) -> Optional[RunName]:
+    """`{env}__{exp}__{seed}__{time}` -> RunName, or None if it does not parse. Env ids never contain `__`, exp
+    names may (everything between the env and the seed), seed and time are integers."""
+    parts = name.split("__")
+    if len(parts) < 4 or not parts[0]:
+        return None
+    exp = "__".join(parts[1:-2])
+    try:
+        seed, stamp = int(parts[-2]), int(parts[-1])
+    except ValueError:
+        return None
+    return RunName(parts[0], exp, seed, stamp) if exp else None
+
+
+def resolve_dir(path: str) -> Tuple[Path, str]:
+    """DIR -> (the folder holding the run folders, the name its figure and table get)."""
+    d = Path(path)
+    if not d.is_dir():
+        raise SystemExit(f"error: {path} does not exist or is not a directory")
+    if (d / "runs").is_dir():
+        return d / "runs", d.resolve().name
+    sweep = d.resolve().name == "runs" and (d.resolve().parent / "logs").is_dir()  # benchmark.sh's <sweep>/runs
+    return d, (d.resolve().parent.name if sweep else d.resolve().name)
+
+
+def read_scalar(run_dir: Path, key: str) -> Tuple[np.ndarray, np.ndarray]:
+    """The (steps, values) of one scalar in a tensorboard run folder, sorted by step (stable); empty if absent."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    if key not in acc.Tags()["scalars"]:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    events = acc.Scalars(key)
+    steps = np.array([e.step for e in events], dtype=np.int64)
+    values = np.array([e.value for e in events], dtype=np.float64)
+    order = np.argsort(steps, kind="stable")
+    return steps[order], values[order]
+
+
+def load_runs(run_root: Path, key: str) -> Dict[Tuple[str, str, int], Run]:
+    """{(env, exp, seed): Run} of the run folders directly under run_root that have `key`. Folders whose names do
+    not parse are skipped (one warning line); of duplicate (env, exp, seed) folders the latest time is kept (one
+    warning line each); runs without `key` are skipped (one warning line)."""
+    named, unparsable = {}, []
+    for d in sorted(p for p in run_root.iterdir() if p.is_dir()):
+        parsed = parse_run_name(d.name)
+        if parsed is None:
+            unparsable.append(d.name)
+        else:
+            named.setdefault((parsed.env, parsed.exp, parsed.seed), []).append((parsed, d))
+    if unparsable:
+        warn(f"skipped {len(unparsable)} folder(s) in {run_root} not named env__exp__seed__time: {', '.join(unparsable)}")
+    runs, missing = {}, []
+    for ident, candidates in sorted(named.items()):
+        candidates.sort(key=lambda c: (c[0].time, c[1].name))
+        parsed, d = candidates[-1]
+        if len(candidates) > 1:
+            warn(f"{len(candidates)} folders for env={ident[0]} exp={ident[1]} seed={ident[2]}: keeping the latest, "
+                 f"{d.name}; ignoring {', '.join(c[1].name for c in candidates[:-1])}")
+        steps, values = read_scalar(d, key)
+        if len(steps) == 0:
+            missing.append(d.name)
+        else:
+            runs[ident] = Run(parsed, d, steps, values)
+    if missing:
+        warn(f"skipped {len(missing)} run(s) in {run_root} without {key!r}: {', '.join(missing)}")
+    return runs
+
+
+# ---------------------------------------------------------------- maths
+def bin_and_smooth(steps, values, bin_size: int, window: int) -> Tuple[np.ndarray, np.ndarray]:
+    """One run's curve: each step goes to the bin round(step / bin_size) * bin_size (halves up), values in one
+    bin are averaged, then a trailing rolling mean over `window` consecutive bins of this run (min periods 1)."""
+    steps, values = np.asarray(steps), np.asarray(values, dtype=np.float64)
+    bins = np.floor(steps / bin_size + 0.5).astype(np.int64) * bin_size
+    uniq, inverse = np.unique(bins, return_inverse=True)
+    binned = np.bincount(inverse, weights=values) / np.bincount(inverse)
+    csum = np.concatenate([[0.0], np.cumsum(binned)])
+    hi = np.arange(1, len(binned) + 1)
+    lo = np.maximum(hi - window, 0)
+    return uniq, (csum[hi] - csum[lo]) / (hi - lo)
+
+
+def curve_stats(curves: List[Tuple[np.ndarray, np.ndarray]]):
+    """Seeds' (bins, values) curves -> (bins, mean, standard error, n) over the seeds that have each bin;
+    SE = std(ddof=1) / sqrt(n), 0 where n = 1."""
+    bins = np.unique(np.concatenate([b for b, _ in curves]))
+    table = np.full((len(curves), len(bins)), np.nan)
+    for k, (b, v) in enumerate(curves):
+        table[k, np.searchsorted(bins, b)] = v
+    n = np.sum(~np.isnan(table), axis=0)
+    mean = np.nanmean(table, axis=0)
+    dev = np.where(np.isnan(table), 0.0, table - mean) ** 2
+    se = np.where(n > 1, np.sqrt(dev.sum(axis=0) / np.maximum(n - 1, 1)) / np.sqrt(n), 0.0)
+    return bins, mean, se, n
+
+
+def mean_se(x) -> Tuple[float, float]:
+    x = np.asarray(x, dtype=np.float64)
+    return float(x.mean()), (float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0)
+
+
+def final_returns(runs: Dict[Tuple[str, str, int], Run]) -> Dict[Tuple[str, str], Dict[int, Tuple[int, float]]]:
+    """{(env, exp): {seed: (step, value)}}: each run's last raw (unbinned, unsmoothed) logged value."""
+    out = {}
+    for (env, exp, seed), run in runs.items():
+        out.setdefault((env, exp), {})[seed] = (int(run.steps[-1]), float(run.values[-1]))
+    return out
+
+
+def normalise(finals: Dict[Tuple[str, str], Dict[int, Tuple[int, float]]]):
+    """Per env, (x - min) / (max - min) over the final returns of all runs of all exps in that env. An env where
+    all final returns are equal gets 0.0 for every run. -> ({(env, exp): array of scores}, [degenerate envs])."""
+    scores, degenerate = {}, []
+    for env in sorted({env for env, _ in finals}):
+        pooled = [v for (e, _), seeds in finals.items() if e == env for _, v in seeds.values()]
+        lo, hi = min(pooled), max(pooled)
+        if hi == lo:
+            degenerate.append(env)
+        for (e, exp), seeds in finals.items():
+            if e == env:
+                x = np.array([seeds[s][1] for s in sorted(seeds)], dtype=np.float64)
+                scores[(env, exp)] = np.zeros_like(x) if hi == lo else (x - lo) / (hi - lo)
+    return scores, degenerate
+
+
+def iqm(x) -> float:
+    return float(scipy.stats.trim_mean(np.asarray(x, dtype=np.float64), 0.25, axis=None))
+
+
+def iqm_with_ci(per_env: List[np.ndarray], resamples: int = 10000, seed: int = 0):
+    """IQM of the pooled scores and its stratified-bootstrap 95% percentile CI (rliable's method: seeds are
+    resampled with replacement independently within each env -- scipy's bootstrap does that with one sample per
+    env -- and the IQM is taken over the pooled resample). -> (iqm, low, high); low = high = None where no CI can
+    be computed (an env with fewer than 2 seeds, or all scores equal)."""
+    per_env = [np.asarray(x, dtype=np.float64) for x in per_env]
+    pooled = np.concatenate(per_env)
+    point = iqm(pooled)
+    if min(len(x) for x in per_env) < 2 or np.all(pooled == pooled[0]):
+        return point, None, None
+
+    def statistic(*samples, axis=-1):
+        return scipy.stats.trim_mean(np.concatenate(samples, axis=axis), 0.25, axis=axis)
+
+    res = scipy.stats.bootstrap(per_env, statistic, n_resamples=resamples, vectorized=True, paired=False,
+                                confidence_level=0.95, method="percentile", rng=np.random.default_rng(seed))
+    low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    if not (np.isfinite(low) and np.isfinite(high)):
+        return point, None, None
+    return point, low, high
+
+
+# ---------------------------------------------------------------- outputs
+def seed_counts(runs) -> Dict[str, Tuple[int, int]]:
+    """{exp: (fewest, most) seeds over its envs}."""
+    per = {}
+    for env, exp, _ in runs:
+        per.setdefault(exp, {}).setdefault(env, 0)
+        per[exp][env] += 1
+    return {exp: (min(c.values()), max(c.values())) for exp, c in per.items()}
+
+
+def fmt_count(lo_hi: Tuple[int, int]) -> str:
+    return str(lo_hi[0]) if lo_hi[0] == lo_hi[1] else f"{lo_hi[0]}-{lo_hi[1]}"
+
+
+def md_table(header: List[str], rows: List[List[str]]) -> List[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def write_table(path: Path, name: str, runs, key: str, resamples: int = 10000, seed: int = 0) -> dict:
+    """Writes the markdown tables of final returns and of the aggregate over envs; returns the aggregate as
+    {exp: {"iqm", "low", "high", "mean", "envs", "runs"}}."""
+    finals = final_returns(runs)
+    envs = sorted({env for env, _ in finals})
+    exps = sorted({exp for _, exp in finals})
+    lines = [f"# {name}: final `{key}`", ""]
+    cells, steps = [], []
+    for exp in exps:
+        row, step_row = [exp], [exp]
+        for env in envs:
+            seeds = finals.get((env, exp))
+            if seeds is None:
+                row.append("-")
+                step_row.append("-")
+                continue
+            m, se = mean_se([v for _, v in seeds.values()])
+            row.append(f"{m:.1f} ± {se:.1f} ({len(seeds)})")
+            step_row.append(f"{np.mean([s for s, _ in seeds.values()]):.0f}")
+        cells.append(row)
+        steps.append(step_row)
+    lines += ["Final return: each seed's last logged (raw: unbinned, unsmoothed) value; `mean ± standard error "
+              "(number of seeds)` over seeds.", ""]
+    lines += md_table(["exp"] + envs, cells)
+    lines += ["", "Env step of that final value, mean over seeds:", ""]
+    lines += md_table(["exp"] + envs, steps)
+
+    scores, degenerate = normalise(finals)
+    aggregate, rows = {}, []
+    for exp in exps:
+        per_env = [scores[(env, exp)] for env in envs if (env, exp) in scores]
+        point, low, high = iqm_with_ci(per_env, resamples, seed)
+        pooled = np.concatenate(per_env)
+        aggregate[exp] = dict(iqm=point, low=low, high=high, mean=float(pooled.mean()), envs=len(per_env),
+                              runs=len(pooled))
+        ci = "n/a" if low is None else f"[{low:.3f}, {high:.3f}]"
+        rows.append([exp, f"{point:.3f}", ci, f"{pooled.mean():.3f}", str(len(per_env)), str(len(pooled))])
+    caption = (f"Aggregate over envs: each final return is min-max normalised per env, (x - min) / (max - min) with "
+               f"min and max over all runs of all exps in that env; IQM = interquartile mean "
+               f"(scipy.stats.trim_mean(x, 0.25)) of an exp's normalised scores pooled over its envs, with a "
+               f"stratified-bootstrap 95% percentile CI ({resamples} resamples, seeds resampled within each env, "
+               f"seed {seed}); n/a where an env has fewer than 2 seeds of the exp or all its scores are equal. "
+               f"An exp is aggregated over the envs it has runs in (`envs`).")
+    if degenerate:
+        caption += f" All final returns are equal in {', '.join(degenerate)}: every run there scores 0.0."
+    lines += ["", "## Aggregate over envs", "", caption, ""]
+    lines += md_table(["exp", "IQM", "95% CI", "mean", "envs", "runs"], rows)
+    path.write_text("\n".join(lines) + "\n")
+    return aggregate
+
+
+def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_return", band: str = "se"):
+    """One panel per env (sorted, ≤ 3 columns), one line per exp (same colour in every panel) with a ± SE (or ± std)
+    band of the binned, smoothed curves over seeds. Returns the figure."""
+    envs = sorted({env for env, _, _ in runs})
+    exps = sorted({exp for _, exp, _ in runs})
+    palette = plt.get_cmap("tab10" if len(exps) <= 10 else "tab20")
+    colours = {exp: palette(k % palette.N) for k, exp in enumerate(exps)}
+    ncols = min(3, len(envs))
+    nrows = math.ceil(len(envs) / ncols)
+    width = max(6.0, 5.0 * ncols)
+    counts = seed_counts(runs)
+    title = [f"{name}: mean ± {'SE' if band == 'se' else 'std'} over seeds, rolling mean over {window} bin(s) of "
+             f"{bin_size} steps",
+             "seeds: " + ", ".join(f"{exp} {fmt_count(counts[exp])}" for exp in exps)]
+    title = [wrapped for line in title for wrapped in textwrap.wrap(line, int(9 * width))]
+    legend_cols = min(len(exps), 2 * ncols)
+    legend_inches = 0.3 * math.ceil(len(exps) / legend_cols) + 0.15
+    height = 3.6 * nrows + 0.25 * len(title) + 0.3 + legend_inches
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width, height), squeeze=False)
+    for ax, env in zip(axes.flat, envs):
+        for exp in exps:
+            curves = [bin_and_smooth(r.steps, r.values, bin_size, window)
+                      for (e, x, _), r in sorted(runs.items()) if e == env and x == exp]
+            if not curves:
+                continue
+            bins, mean, se, n = curve_stats(curves)
+            spread = se if band == "se" else se * np.sqrt(n)  # std(ddof=1) = SE * sqrt(n)
+            ax.plot(bins, mean, color=colours[exp], label=exp, lw=1.6)
+            ax.fill_between(bins, mean - spread, mean + spread, color=colours[exp], alpha=0.2, lw=0)
+        ax.set_title(env)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(key.split("/")[-1].replace("_", " "))
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
+        ax.grid(alpha=0.3)
+    for ax in axes.flat[len(envs):]:
+        fig.delaxes(ax)
+    fig.suptitle("\n".join(title))
+    handles = [plt.Line2D([], [], color=colours[exp], lw=2) for exp in exps]
+    fig.legend(handles, exps, loc="lower center", ncol=legend_cols, frameon=False)
+    fig.tight_layout(rect=(0, legend_inches / height, 1, 1))
+    return fig
+
+
+# ---------------------------------------------------------------- main
+def check_args(args: Args) -> None:
+    """Refuses flag values that cannot work, with one line each, before anything is read."""
+    problems = [
+        (args.window < 1, "--window must be at least 1"),
+        (args.bin_size <= 0, "--bin-size must be positive"),
+        (args.resamples < 1, "--resamples must be positive"),
+        (not args.dirs, "give at least one DIR"),
+    ]
+    for failed, message in problems:
+        if failed:
+            raise SystemExit(f"error: {message}")
+
+
+def main(argv=None) -> List[Path]:
+    args = tyro.cli(Args, args=argv)
+    check_args(args)
+    targets = []  # every DIR is checked and read before anything is written
+    for given in args.dirs:
+        run_root, name = resolve_dir(given)
+        out = Path(args.out_dir) if args.out_dir else Path(given)
+        if any(out.resolve() == o.resolve() and name == n for _, n, o in targets):
+            raise SystemExit(f"error: two DIRs named {name!r} would write the same {out / name}.png")
+        runs = load_runs(run_root, args.key)
+        if not runs:
+            raise SystemExit(f"error: no runs with {args.key!r} in {run_root}")
+        targets.append((runs, name, out))
+    written = []
+    for runs, name, out in targets:
+        out.mkdir(parents=True, exist_ok=True)
+        table = out / f"{name}.md"
+        write_table(table, name, runs, args.key, args.resamples, args.seed)
+        fig = plot(name, runs, args.bin_size, args.window, args.key, args.band)
+        figure = out / f"{name}.png"
+        fig.savefig(figure, dpi=120)
+        plt.close(fig)
+        for p in (figure, table):
+            print(p)
+        written += [figure, table]
+    return written
+
+
+if __name__ == "__main__":
+    main()

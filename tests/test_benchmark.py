@@ -1,0 +1,201 @@
+"""benchmark.sh: the presets' command lines, a real tiny sweep, resuming, failures, bad input."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, read_scalars
+
+BENCH = str(ROOT / "benchmark.sh")
+PY = sys.executable
+TINY = ["--algos", "ppo trpo", "--envs", "InvertedPendulum-v5", "--seeds", "1-2", "--workers", "2", "--total-timesteps", "256"]
+TINY_FLAGS = ["--num-steps", "128", "--eval-every", "128", "--eval-episodes", "1"]  # passed to every run, after --
+
+
+def bench(*args, timeout=300):
+    env = dict(os.environ, PYTHON=PY)
+    return subprocess.run([BENCH, *args], capture_output=True, text=True, env=env, timeout=timeout)
+
+
+def commands(*args):
+    """The command lines `--dry-run` prints (comment lines dropped)."""
+    out = bench("--dry-run", *args)
+    assert out.returncode == 0, out.stderr
+    return [line for line in out.stdout.splitlines() if not line.startswith("#")]
+
+
+def line(script, exp, env, seed, steps, *flags):
+    return " ".join([PY, str(ROOT / script), "--exp-name", exp, "--env-id", env, "--seed", str(seed),
+                     "--total-timesteps", str(steps), "--no-progress-bar", *flags])
+
+
+MUJOCO = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5", "Humanoid-v5"]
+
+
+@pytest.mark.parametrize("preset, n_runs, configs, example", [
+    ("mujoco", 4 * 5 * 10, {"ppo_plus", "ppo", "trpo", "sac"},
+     line("sac_continuous.py", "sac", "Humanoid-v5", 10, 5000000)),
+    ("dog", 4 * 4 * 10, {"ppo_plus", "ppo", "trpo", "sac"},
+     line("trpo_continuous.py", "trpo", "dm_control/dog-run-v0", 3, 5000000)),
+    ("ablations", 8 * 5 * 5, {"ppo_plus", "ppo_plus-on-policy-critic", "ppo_plus-unbounded-actions",
+                              "ppo_plus-no-entropy", "ppo_plus-no-layernorm", "ppo_plus-single-critic",
+                              "ppo_plus-no-gae", "ppo_plus-min-target"},
+     line("ppo_plus_continuous.py", "ppo_plus-single-critic", "Ant-v5", 5, 1000000, "--num-critics", "1")),
+    ("lambda", 8 * 5 * 5, {f"{a}-lambda{x}" for a in ("ppo_plus", "ppo") for x in ("0.0", "0.5", "0.7", "0.95")},
+     line("ppo_continuous.py", "ppo-lambda0.7", "Walker2d-v5", 2, 1000000, "--gae-lambda", "0.7")),
+    ("buffer", 5 * 5 * 5, {f"ppo_plus-buffer{b}" for b in (5000, 10000, 50000, 100000, 200000)},
+     line("ppo_plus_continuous.py", "ppo_plus-buffer5000", "Hopper-v5", 1, 1000000, "--buffer-size", "5000")),
+    ("ppo-sensitivity", 5 * 5 * 5, {"ppo", "ppo-no-reward-norm", "ppo-no-obs-norm", "ppo-lambda0.0", "ppo-lambda0.7"},
+     line("ppo_continuous.py", "ppo-no-obs-norm", "HalfCheetah-v5", 4, 1000000, "--no-norm-obs")),
+])
+def test_dry_run_prints_each_presets_commands(tmp_path, preset, n_runs, configs, example):
+    lines = commands("--preset", preset, "--out", str(tmp_path))
+    assert len(lines) == len(set(lines)) == n_runs
+    assert example in lines
+    assert {ln.split("--exp-name ")[1].split()[0] for ln in lines} == configs
+    envs = {ln.split("--env-id ")[1].split()[0] for ln in lines}
+    assert envs == (set(MUJOCO) if preset != "dog" else
+                    {f"dm_control/dog-{t}-v0" for t in ("stand", "walk", "trot", "run")})
+    assert not (tmp_path / "runs").exists()  # a dry run runs nothing
+
+
+def test_dry_run_applies_the_overrides_in_order(tmp_path):
+    lines = commands("--preset", "lambda", "--algos", "ppo", "--envs", "Hopper-v5", "--seeds", "2,4",
+                     "--total-timesteps", "3000", "--algo-args", "ppo=--num-envs 2", "--algo-args", "sac=--tau 0.01",
+                     "--out", str(tmp_path), "--", "--eval-every", "500")
+    assert lines == [line("ppo_continuous.py", f"ppo-lambda{x}", "Hopper-v5", s, 3000, "--gae-lambda", x,
+                          "--num-envs", "2", "--eval-every", "500")
+                     for x in ("0.0", "0.5", "0.7", "0.95") for s in (2, 4)]
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep")
+    first = bench(*TINY, "--out", str(out), "--", *TINY_FLAGS)
+    return out, first
+
+
+def run_folders(out):
+    return sorted(p.name for p in (out / "runs").iterdir())
+
+
+def test_tiny_sweep_writes_one_run_folder_and_log_per_run(tiny_sweep):
+    out, first = tiny_sweep
+    assert first.returncode == 0, first.stdout + first.stderr
+    assert "4 runs finished, 0 skipped (already done), 0 failed" in first.stdout
+    names = run_folders(out)
+    assert [n.rsplit("__", 1)[0] for n in names] == [f"InvertedPendulum-v5__{a}__{s}"
+                                                     for a in ("ppo", "trpo") for s in (1, 2)]
+    for name in names:
+        scalars = read_scalars(out / "runs" / name)
+        assert [step for step, _ in scalars["eval/episodic_return"]] == [128, 256]
+        algo, seed = name.split("__")[1:3]
+        log = (out / "logs" / algo / f"InvertedPendulum-v5__{seed}.log").read_text()
+        assert "Traceback" not in log
+        done = (out / "logs" / algo / f"InvertedPendulum-v5__{seed}.done").read_text().strip()
+        assert done == line(f"{algo}_continuous.py", algo, "InvertedPendulum-v5", seed, 256, *TINY_FLAGS)
+
+
+def test_rerunning_a_finished_sweep_skips_every_run(tiny_sweep):
+    out, _ = tiny_sweep
+    before = run_folders(out)
+    again = bench(*TINY, "--out", str(out), "--", *TINY_FLAGS)
+    assert again.returncode == 0
+    assert "0 runs to do (4 already done)" in again.stdout
+    assert run_folders(out) == before
+
+
+def test_a_finished_run_made_by_another_command_is_refused(tiny_sweep):
+    out, _ = tiny_sweep
+    before = run_folders(out)
+    other = bench(*TINY, "--out", str(out), "--", "--num-steps", "128", "--eval-every", "256")
+    assert other.returncode == 2
+    assert other.stderr.count("\n") == 1 and other.stderr.startswith("error: ")
+    assert "made by another command" in other.stderr
+    assert run_folders(out) == before
+
+
+def test_plot_results_reads_the_sweep(tiny_sweep, tmp_path):
+    """The sweep's layout is what plot_results.py reads: its table holds each algorithm's final eval returns."""
+    out, _ = tiny_sweep
+    res = subprocess.run([PY, str(ROOT / "plot_results.py"), str(out), "--out-dir", str(tmp_path), "--bin-size", "128",
+                          "--resamples", "200"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    table = (tmp_path / f"{out.name}.md").read_text()
+    assert (tmp_path / f"{out.name}.png").read_bytes()[:4] == b"\x89PNG"
+    for algo in ("ppo", "trpo"):
+        finals = [read_scalars(d)["eval/episodic_return"][-1][1] for d in sorted((out / "runs").glob(f"*__{algo}__*"))]
+        se = np.std(finals, ddof=1) / np.sqrt(2)
+        assert f"| {algo} | {np.mean(finals):.1f} ± {se:.1f} (2) |" in table
+
+
+def test_a_failed_run_is_reported_and_the_others_finish(tmp_path):
+    args = ["--algos", "trpo", "--envs", "NoSuchEnv-v5 InvertedPendulum-v5", "--seeds", "1", "--workers", "1",
+            "--total-timesteps", "256", "--out", str(tmp_path), "--", "--num-steps", "128", "--eval-every", "128",
+            "--eval-episodes", "1"]
+    res = bench(*args)
+    assert res.returncode == 1
+    log = tmp_path / "logs" / "trpo" / "NoSuchEnv-v5__1.log"
+    assert f"failed: trpo NoSuchEnv-v5 seed 1 (exit 1): {log}" in res.stdout
+    assert log.read_text().strip().splitlines()[-1].startswith("error: ")
+    assert (tmp_path / "logs" / "trpo" / "InvertedPendulum-v5__1.done").exists()
+    assert [n.rsplit("__", 1)[0] for n in run_folders(tmp_path)] == ["InvertedPendulum-v5__trpo__1"]
+    retry = bench(*args)  # only what is missing runs again, and fails again
+    assert retry.returncode == 1
+    assert "1 runs to do (1 already done)" in retry.stdout
+
+
+def test_a_killed_sweep_resumes_where_it_stopped(tmp_path):
+    """Kill the sweep while its second run trains; the rerun skips the first and redoes the second, whose partial
+    run folder is replaced, so each run keeps exactly one folder."""
+    long_ppo = ["--algo-args", "ppo=--total-timesteps 2000000"]  # after the sweep's budget, so it wins
+    args = ["--algos", "trpo ppo", "--envs", "InvertedPendulum-v5", "--seeds", "97", "--workers", "1",
+            "--total-timesteps", "256", "--out", str(tmp_path)]
+    tail = ["--", "--num-steps", "128", "--eval-every", "128", "--eval-episodes", "1"]
+    proc = subprocess.Popen([BENCH, *args, *long_ppo, *tail], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=dict(os.environ, PYTHON=PY), start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not list((tmp_path / "runs").glob("*__ppo__97__*")):  # the second run has built its envs
+        assert time.monotonic() < deadline and proc.poll() is None, "the second run never started"
+        time.sleep(0.2)
+    time.sleep(1.0)
+    partial = [n for n in run_folders(tmp_path) if "__ppo__" in n]
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert "interrupted" in err
+    assert not (tmp_path / "logs" / "ppo" / "InvertedPendulum-v5__97.done").exists()
+    # no training process outlives the sweep
+    assert subprocess.run(["pgrep", "-f", "ppo_continuous.py --exp-name ppo --env-id InvertedPendulum-v5 --seed 97"],
+                          capture_output=True).returncode == 1
+    time.sleep(1.1)  # the rerun's folder gets a later timestamp
+    trpo_before = [n for n in run_folders(tmp_path) if "__trpo__" in n]
+    res = bench(*args, *tail)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "1 runs to do (1 already done)" in res.stdout
+    folders = run_folders(tmp_path)
+    assert [n for n in folders if "__trpo__" in n] == trpo_before
+    ppo_now = [n for n in folders if "__ppo__" in n]
+    assert len(partial) == 1 and len(ppo_now) == 1 and ppo_now != partial
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--algos", "dqn"], "error: unknown algorithm 'dqn'"),
+    (["--preset", "atari"], "error: unknown --preset 'atari'"),
+    (["--algos", "ppo", "--seeds", "five"], "error: --seeds takes"),
+    (["--algos", "ppo", "--seeds", "5-1"], "error: --seeds range '5-1' is empty"),
+    (["--algos", "ppo", "--workers", "0"], "error: --workers must be a positive integer"),
+    (["--algos", "ppo", "--total-timesteps", "1e6"], "error: --total-timesteps must be a positive integer"),
+    (["--algos", "ppo", "--gae-lambda", "0.7"], "error: unknown option '--gae-lambda' (script flags go after --"),
+    (["--preset", "buffer", "--algos", "sac"], "error: --preset buffer has no configuration of --algos 'sac'"),
+    (["--algo-args", "ppo"], "error: --algo-args takes ALGO=FLAGS"),
+    ([], "error: give --preset NAME or --algos"),
+])
+def test_bad_input_gives_one_error_line(tmp_path, args, message):
+    res = bench("--dry-run", "--out", str(tmp_path), *args)
+    assert res.returncode == 2
+    assert res.stderr.count("\n") == 1 and res.stderr.startswith(message), res.stderr

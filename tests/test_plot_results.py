@@ -1,0 +1,309 @@
+"""Tests of plot_results.py: run-name parsing, binning and smoothing, the curve statistics, the final-return and
+aggregate (IQM, stratified bootstrap) tables, the figure, duplicate and unparsable run folders, and the CLI's
+one-line errors -- on synthetic tensorboard event files with hand-computable values. Seeded; a few seconds."""
+import math
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scipy.stats
+from conftest import ROOT, read_scalars
+from torch.utils.tensorboard import SummaryWriter
+
+import plot_results as pr
+
+KEY = "eval/episodic_return"
+ENVS = ("Hopper-v5", "dm_control_dog-run-v0")
+EXPS = ("ppo", "ppo_plus")
+SEEDS = (1, 2, 3)
+PPO_STEPS = (20480, 40960, 61440, 81920, 98304)  # PPO/TRPO: evaluations land on rollout boundaries
+PLUS_STEPS = (20000, 40000, 60000, 80000, 100000)  # PPO+/SAC: exact multiples of --eval-every
+SCALE = {"Hopper-v5": 100.0, "dm_control_dog-run-v0": 10.0}
+SHAPE = np.array([1.0, 3.0, 4.0, 6.0, 2.0])  # the last value is neither the max nor the smoothed curve's end
+
+
+def value(env, exp, seed, k):
+    """The k-th (1-based) evaluation of a synthetic run: scale * SHAPE[k], seeds scale/10 apart, ppo_plus +scale/2."""
+    s = SCALE[env]
+    return s * SHAPE[k - 1] + s / 10 * seed + (s / 2 if exp == "ppo_plus" else 0.0)
+
+
+def write_run(root, name, steps, values, key=KEY):
+    w = SummaryWriter(str(root / name))
+    for step, v in zip(steps, values):
+        w.add_scalar(key, v, step)
+    w.add_scalar("charts/SPS", 1.0, steps[-1])
+    w.close()
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    """A benchmark.sh-shaped sweep dir `mujoco/`: 2 envs x 2 exps x 3 seeds, plus an older duplicate of
+    (Hopper-v5, ppo_plus, 1) with wild values, an unparsable folder and a `logs/` folder to be ignored."""
+    d = tmp_path_factory.mktemp("sweep") / "mujoco"
+    runs = d / "runs"
+    for env in ENVS:
+        for exp in EXPS:
+            steps = PPO_STEPS if exp == "ppo" else PLUS_STEPS
+            for seed in SEEDS:
+                write_run(runs, f"{env}__{exp}__{seed}__{1765700000 + seed}", steps,
+                          [value(env, exp, seed, k) for k in range(1, 6)])
+    write_run(runs, "Hopper-v5__ppo_plus__1__1765600000", PLUS_STEPS, [1e6] * 5)  # an older run, rerun since
+    write_run(runs, "scratch", PLUS_STEPS, [-1e6] * 5)
+    (d / "logs").mkdir()
+    (d / "logs" / "Hopper-v5__ppo__1.log").write_text("training log\n")
+    return d
+
+
+def expected_finals(env, exp):
+    return np.array([value(env, exp, s, 5) for s in SEEDS])
+
+
+def expected_normalised(exp):
+    """Per env min-max over all 6 final returns of both exps, pooled over envs, computed independently."""
+    out = []
+    for env in ENVS:
+        pooled = np.concatenate([expected_finals(env, e) for e in EXPS])
+        out.append((expected_finals(env, exp) - pooled.min()) / (pooled.max() - pooled.min()))
+    return out
+
+
+# ---------------------------------------------------------------- parsing and reading
+def test_parse_run_name():
+    assert pr.parse_run_name("Hopper-v5__ppo_plus__3__1765700000") == ("Hopper-v5", "ppo_plus", 3, 1765700000)
+    assert pr.parse_run_name("dm_control_dog-run-v0__ppo_plus-no-entropy__1__1765700001") == (
+        "dm_control_dog-run-v0", "ppo_plus-no-entropy", 1, 1765700001)
+    assert pr.parse_run_name("Walker2d-v5__ppo.lam__0.7__12__99") == ("Walker2d-v5", "ppo.lam__0.7", 12, 99)
+    for bad in ("scratch", "Hopper-v5__ppo__1", "Hopper-v5__ppo__one__17657", "Hopper-v5____1__17657",
+                "__ppo__1__17657", "Hopper-v5__ppo__1__t17657"):
+        assert pr.parse_run_name(bad) is None, bad
+
+
+def test_resolve_dir_names(tmp_path):
+    (tmp_path / "mujoco" / "runs").mkdir(parents=True)
+    (tmp_path / "mujoco" / "logs").mkdir()  # benchmark.sh's sweep: its runs/ is named after it
+    (tmp_path / "hand" / "runs").mkdir(parents=True)
+    (tmp_path / "loose").mkdir()
+    assert pr.resolve_dir(str(tmp_path / "mujoco")) == (tmp_path / "mujoco" / "runs", "mujoco")
+    assert pr.resolve_dir(str(tmp_path / "mujoco" / "runs")) == (tmp_path / "mujoco" / "runs", "mujoco")
+    assert pr.resolve_dir(str(tmp_path / "loose")) == (tmp_path / "loose", "loose")
+    assert pr.resolve_dir(str(tmp_path / "hand" / "runs")) == (tmp_path / "hand" / "runs", "runs")
+    with pytest.raises(SystemExit, match="^error: .*does not exist"):
+        pr.resolve_dir(str(tmp_path / "nope"))
+
+
+def test_load_runs_keeps_latest_duplicate_and_skips_unparsable(sweep, capsys):
+    runs = pr.load_runs(sweep / "runs", KEY)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(runs) == len(ENVS) * len(EXPS) * len(SEEDS)
+    kept = runs[("Hopper-v5", "ppo_plus", 1)]
+    assert kept.path.name == "Hopper-v5__ppo_plus__1__1765700001" and kept.name.time == 1765700001
+    assert kept.values.tolist() == [value("Hopper-v5", "ppo_plus", 1, k) for k in range(1, 6)]
+    assert runs[("Hopper-v5", "ppo", 2)].steps.tolist() == list(PPO_STEPS)
+    dup = [line for line in err if "Hopper-v5__ppo_plus__1__1765600000" in line]
+    assert len(dup) == 1 and dup[0].startswith("warning:") and "keeping the latest" in dup[0]
+    assert len([line for line in err if "scratch" in line]) == 1
+    assert len(err) == 2
+
+
+# ---------------------------------------------------------------- maths
+def test_bin_and_smooth_by_hand():
+    steps = [0, 9000, 20480, 39000, 41000, 98304]
+    values = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    bins, raw = pr.bin_and_smooth(steps, values, 20000, 1)
+    # 0 and 9000 -> bin 0; 20480 -> 20000; 39000 and 41000 -> 40000; 98304 -> 100000
+    assert bins.tolist() == [0, 20000, 40000, 100000]
+    assert raw.tolist() == [1.5, 3.0, 4.5, 6.0]
+    bins, smooth = pr.bin_and_smooth(steps, values, 20000, 2)  # trailing mean over consecutive bins of the run
+    assert bins.tolist() == [0, 20000, 40000, 100000]
+    np.testing.assert_allclose(smooth, [1.5, 2.25, 3.75, 5.25])
+    _, smooth3 = pr.bin_and_smooth(steps, values, 20000, 3)
+    np.testing.assert_allclose(smooth3, [1.5, 2.25, 3.0, 4.5])
+    _, wide = pr.bin_and_smooth(steps, values, 20000, 100)  # min periods 1: a plain running mean
+    np.testing.assert_allclose(wide, np.cumsum(raw) / np.arange(1, 5))
+    # round half to even, like Python's round(step / bin_size)
+    assert pr.bin_and_smooth([10000, 30000], [0.0, 0.0], 20000, 1)[0].tolist() == [20000, 40000]  # halves go up
+
+
+def test_ppo_steps_land_in_the_same_bins_as_exact_multiples():
+    assert pr.bin_and_smooth(PPO_STEPS, np.ones(5), 20000, 5)[0].tolist() == list(PLUS_STEPS)
+
+
+def test_curve_stats_equal_numpy():
+    rng = np.random.default_rng(0)
+    curves = [(np.array([0, 10, 20, 30]), rng.normal(size=4)),
+              (np.array([0, 10, 20]), rng.normal(size=3)),
+              (np.array([10, 20, 30, 40]), rng.normal(size=4))]
+    bins, mean, se, n = pr.curve_stats(curves)
+    assert bins.tolist() == [0, 10, 20, 30, 40]
+    assert n.tolist() == [2, 3, 3, 2, 1]
+    for j, b in enumerate(bins):
+        x = np.array([v[list(c).index(b)] for c, v in curves if b in c])
+        assert mean[j] == pytest.approx(x.mean())
+        assert se[j] == pytest.approx(x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else 0.0)
+    assert se[-1] == 0.0
+
+
+def test_normalise_and_degenerate_env():
+    finals = {("A", "x"): {1: (10, 0.0), 2: (10, 10.0)}, ("A", "y"): {1: (10, 5.0)},
+              ("B", "x"): {1: (10, 3.0), 2: (10, 3.0)}}
+    scores, degenerate = pr.normalise(finals)
+    np.testing.assert_allclose(scores[("A", "x")], [0.0, 1.0])
+    np.testing.assert_allclose(scores[("A", "y")], [0.5])
+    np.testing.assert_allclose(scores[("B", "x")], [0.0, 0.0])
+    assert degenerate == ["B"]
+
+
+def test_iqm_with_ci():
+    per_env = expected_normalised("ppo")
+    point, low, high = pr.iqm_with_ci(per_env, resamples=2000, seed=0)
+    assert point == pytest.approx(scipy.stats.trim_mean(np.concatenate(per_env), 0.25)) and point == pytest.approx(1 / 7)
+    assert low <= point <= high and low < high
+    assert pr.iqm_with_ci(per_env, resamples=2000, seed=0) == (point, low, high)  # seeded
+    # degenerate: an env with one seed, or all scores equal -> no CI
+    assert pr.iqm_with_ci([np.array([0.2, 0.4]), np.array([0.9])])[1:] == (None, None)
+    assert pr.iqm_with_ci([np.array([0.5, 0.5]), np.array([0.5, 0.5])]) == (0.5, None, None)
+
+
+# ---------------------------------------------------------------- outputs
+@pytest.fixture(scope="module")
+def outputs(sweep, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out")
+    written = pr.main([str(sweep), "--out-dir", str(out), "--resamples", "2000"])
+    return out, written
+
+
+def table_cells(text, header_start):
+    """{(row, column): cell} of the markdown table whose header starts with header_start."""
+    lines = text.splitlines()
+    i = next(k for k, line in enumerate(lines) if line.startswith(header_start))
+    header = [c.strip() for c in lines[i].strip("|").split("|")]
+    cells = {}
+    for line in lines[i + 2:]:
+        if not line.startswith("|"):
+            break
+        row = [c.strip() for c in line.strip("|").split("|")]
+        cells.update({(row[0], h): c for h, c in zip(header[1:], row[1:])})
+    return cells
+
+
+def test_final_return_table(outputs):
+    out, written = outputs
+    assert written == [out / "mujoco.png", out / "mujoco.md"]
+    text = (out / "mujoco.md").read_text()
+    cells = table_cells(text, "| exp | Hopper-v5 | dm_control_dog-run-v0 |")
+    # by hand: Hopper ppo finals 210, 220, 230 -> 220.0 ± 10/sqrt(3); dog ppo_plus 26, 27, 28 -> 27.0 ± 0.577
+    assert cells[("ppo", "Hopper-v5")] == "220.0 ± 5.8 (3)"
+    assert cells[("ppo_plus", "dm_control_dog-run-v0")] == "27.0 ± 0.6 (3)"
+    for env in ENVS:
+        for exp in EXPS:
+            x = expected_finals(env, exp)
+            assert cells[(exp, env)] == f"{x.mean():.1f} ± {x.std(ddof=1) / math.sqrt(3):.1f} (3)"
+    # the step each final value was taken at: the runs' last logged step
+    second = text[text.index("Env step of that final value"):]
+    steps = table_cells(second, "| exp |")
+    assert steps[("ppo", "Hopper-v5")] == "98304" and steps[("ppo_plus", "dm_control_dog-run-v0")] == "100000"
+
+
+def test_aggregate_table(outputs):
+    text = (outputs[0] / "mujoco.md").read_text()
+    assert "min-max normalised per env" in text
+    cells = table_cells(text, "| exp | IQM |")
+    for exp in EXPS:
+        scores = np.concatenate(expected_normalised(exp))
+        iqm = float(cells[(exp, "IQM")])
+        assert iqm == pytest.approx(scipy.stats.trim_mean(scores, 0.25), abs=5e-4)
+        assert float(cells[(exp, "mean")]) == pytest.approx(scores.mean(), abs=5e-4)
+        low, high = map(float, re.fullmatch(r"\[(\S+), (\S+)\]", cells[(exp, "95% CI")]).groups())
+        assert low <= iqm <= high
+        assert cells[(exp, "envs")] == "2" and cells[(exp, "runs")] == "6"
+    assert float(cells[("ppo_plus", "IQM")]) == pytest.approx(6 / 7, abs=5e-4)
+
+
+def test_degenerate_aggregate_gives_na(tmp_path):
+    runs = tmp_path / "runs"
+    write_run(runs, "Hopper-v5__a__1__1", PLUS_STEPS, [1.0, 2.0, 3.0, 4.0, 5.0])
+    write_run(runs, "Hopper-v5__a__2__1", PLUS_STEPS, [1.0, 2.0, 3.0, 4.0, 7.0])
+    write_run(runs, "Hopper-v5__b__1__1", PLUS_STEPS, [1.0, 2.0, 3.0, 4.0, 6.0])  # one seed: no CI
+    write_run(runs, "Ant-v5__a__1__1", PLUS_STEPS, [9.0] * 5)  # all equal: normalised to 0.0
+    write_run(runs, "Ant-v5__a__2__1", PLUS_STEPS, [9.0] * 5)
+    loaded = pr.load_runs(runs, KEY)
+    agg = pr.write_table(tmp_path / "t.md", "t", loaded, KEY, resamples=500)
+    text = (tmp_path / "t.md").read_text()
+    cells = table_cells(text, "| exp | IQM |")
+    assert cells[("b", "95% CI")] == "n/a" and cells[("b", "IQM")] == "0.500" and cells[("b", "envs")] == "1"
+    assert agg["b"]["low"] is None
+    # a: Hopper scores 0, 1; Ant 0, 0 -> IQM of [0, 0, 0, 1] = 0; the CI is computable (not all equal)
+    assert cells[("a", "IQM")] == "0.000" and cells[("a", "95% CI")] != "n/a"
+    assert "every run there scores 0.0" in text and "Ant-v5" in text
+    assert table_cells(text, "| exp | Ant-v5 |")[("b", "Ant-v5")] == "-"
+
+
+def test_png_and_figure(sweep, outputs):
+    with open(outputs[0] / "mujoco.png", "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    runs = pr.load_runs(sweep / "runs", KEY)
+    fig = pr.plot("mujoco", runs, 20000, 5, KEY)
+    assert len(fig.axes) == len(ENVS)
+    assert [ax.get_title() for ax in fig.axes] == sorted(ENVS)
+    assert "mujoco" in fig._suptitle.get_text() and "ppo 3" in fig._suptitle.get_text()
+    colours = {}
+    for ax, env in zip(fig.axes, sorted(ENVS)):
+        assert [line.get_label() for line in ax.lines] == list(EXPS)
+        for line, exp in zip(ax.lines, EXPS):
+            # trailing mean (window 5 >= 5 points: the running mean) of value(k), then the mean over the seeds
+            s = SCALE[env]
+            running = np.cumsum(SHAPE) / np.arange(1, 6)
+            expected = s * running + s / 10 * np.mean(SEEDS) + (s / 2 if exp == "ppo_plus" else 0.0)
+            np.testing.assert_array_equal(line.get_xdata(), PLUS_STEPS)
+            np.testing.assert_allclose(line.get_ydata(), expected, rtol=1e-6)
+            colours.setdefault(exp, line.get_color())
+            assert line.get_color() == colours[exp]
+    assert colours["ppo"] != colours["ppo_plus"]
+    # four envs: a 2 x 3 grid whose two spare cells are removed, window 2 against a hand-computed curve
+    four = {(env, "x", 1): pr.Run(pr.RunName(env, "x", 1, 1), None, np.array(PLUS_STEPS), SHAPE)
+            for env in ("A-v0", "B-v0", "C-v0", "D-v0")}
+    fig = pr.plot("four", four, 20000, 2, KEY)
+    assert [ax.get_title() for ax in fig.axes] == ["A-v0", "B-v0", "C-v0", "D-v0"]
+    np.testing.assert_allclose(fig.axes[3].lines[0].get_ydata(), [1.0, 2.0, 3.5, 5.0, 4.0])
+
+
+def test_band_is_the_standard_error_or_the_standard_deviation():
+    runs = {("A-v0", "x", s): pr.Run(pr.RunName("A-v0", "x", s, 1), None, np.array([20000, 40000]), np.array(v))
+            for s, v in ((1, [0.0, 0.0]), (2, [2.0, 4.0]), (3, [4.0, 8.0]))}  # means 2, 4; stds 2, 4
+    for band, factor in (("se", 1 / np.sqrt(3)), ("std", 1.0)):
+        fig = pr.plot("b", runs, 20000, 1, KEY, band)
+        ys = fig.axes[0].collections[0].get_paths()[0].vertices[:, 1]
+        assert ys.max() == pytest.approx(4 + 4 * factor) and ys.min() == pytest.approx(2 - 2 * factor)
+        assert ("± SE" if band == "se" else "± std") in fig._suptitle.get_text()
+        pr.plt.close(fig)
+
+
+def test_main_default_out_dir_is_the_dir(sweep, tmp_path, capsys):
+    # a plain directory of run folders (here one named `runs`, not in a sweep) is named after itself and gets the files
+    runs = tmp_path / "hand" / "runs"
+    write_run(runs, "Hopper-v5__ppo_plus__1__1", PLUS_STEPS, [1.0, 2.0, 3.0, 4.0, 5.0])
+    assert read_scalars(runs / "Hopper-v5__ppo_plus__1__1")[KEY][-1] == (100000, 5.0)
+    pr.main([str(runs), "--resamples", "100"])
+    assert capsys.readouterr().out.split() == [str(runs / "runs.png"), str(runs / "runs.md")]
+    assert "5.0 ± 0.0 (1)" in (runs / "runs.md").read_text() and "n/a" in (runs / "runs.md").read_text()
+
+
+# ---------------------------------------------------------------- CLI errors
+@pytest.mark.parametrize("flags, message", [
+    (["{tmp}/nope"], "does not exist"),
+    (["{tmp}"], "no runs with 'eval/episodic_return'"),
+    (["{tmp}", "--window", "0"], "--window"),
+    (["{tmp}", "--bin-size", "0"], "--bin-size"),
+])
+def test_one_line_errors(tmp_path, flags, message):
+    write_run(tmp_path, "Hopper-v5__ppo__1__1", PLUS_STEPS, np.ones(5), key="charts/episodic_return")
+    proc = subprocess.run([sys.executable, str(ROOT / "plot_results.py"), *[f.format(tmp=tmp_path) for f in flags]],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error:") and message in last, proc.stderr
+    assert not list(tmp_path.glob("*.png")) and not list(tmp_path.glob("*.md"))
