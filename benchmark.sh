@@ -163,7 +163,7 @@ PY="${PYTHON:-$(command -v python || command -v python3)}"
 [[ -n "$PY" ]] || die "no python on PATH (activate the virtual environment, or set PYTHON)"
 if [[ "$PY" == */* ]]; then PY="$(cd "$(dirname "$PY")" && pwd)/$(basename "$PY")"; fi
 
-# ---- the runs of the sweep: one line per run, "config|env|seed|command"
+# ---- the runs of the sweep: one line per run, "config|algo|env|seed|command"
 RUNS=()
 while IFS='|' read -r name algo flags; do
   [[ "$name" != *__* ]] || die "configuration name '$name' must not contain '__'"
@@ -173,7 +173,7 @@ while IFS='|' read -r name algo flags; do
            --total-timesteps "${BUDGET:-$(default_budget "$env")}" --no-progress-bar
            $flags ${ALGO_ARGS[$algo]:-} "${PASSTHROUGH[@]}")
       line="$(printf '%q ' "${cmd[@]}")"
-      RUNS+=("$name|$env|$seed|${line% }")
+      RUNS+=("$name|$algo|$env|$seed|${line% }")
     done
   done
 done <<<"$CONFIGS"
@@ -181,13 +181,15 @@ done <<<"$CONFIGS"
 base_of() { echo "$OUT/logs/$1/${2//\//_}__$3"; }           # config env seed -> logs/<config>/<env>__<seed>
 run_dirs_of() { compgen -G "$OUT/runs/${2//\//_}__$1__$3__*"; }  # the run folders a run has written
 
-# a run is done when its marker holds this very command and its run folder exists
+# a run is done when its marker holds the same script and flags (the python and the checkout's path may differ)
+# and its run folder exists
 TODO=() SKIPPED=0
 for run in "${RUNS[@]}"; do
-  IFS='|' read -r name env seed cmd <<<"$run"
+  IFS='|' read -r name algo env seed cmd <<<"$run"
   base="$(base_of "$name" "$env" "$seed")"
   if [[ -f "$base.done" ]] && run_dirs_of "$name" "$env" "$seed" >/dev/null; then
-    if [[ "$(cat "$base.done")" != "$cmd" ]]; then
+    script="/${SCRIPT[$algo]} " done_cmd="$(cat "$base.done")"
+    if [[ "$done_cmd" != *"$script"* || "${done_cmd##*"$script"}" != "${cmd##*"$script"}" ]]; then
       die "$OUT already holds $name $env seed $seed, made by another command ($base.done); use another --out, or delete that run"
     fi
     SKIPPED=$((SKIPPED + 1))
@@ -198,11 +200,16 @@ done
 
 if ((DRY_RUN)); then
   echo "# ${#TODO[@]} runs to do, $SKIPPED already done, in $OUT (each with OMP_NUM_THREADS=1, from that folder; logs in logs/<config>/<env>__<seed>.log)"
-  for run in "${TODO[@]}"; do echo "${run#*|*|*|}"; done
+  for run in "${TODO[@]}"; do echo "${run#*|*|*|*|}"; done
   exit 0
 fi
 
 # ---- running: at most $WORKERS at once; a failure does not stop the others
+# one sweep at a time per folder: two would delete each other's partial runs
+if command -v flock >/dev/null; then
+  exec 9>"$OUT/.benchmark.lock"
+  flock -n 9 || die "another benchmark.sh is running in $OUT"
+fi
 kill_tree() {  # the process first, so it cannot report its children's deaths, then its children
   local c kids; kids="$(pgrep -P "$1" 2>/dev/null)"
   kill -TERM "$1" 2>/dev/null
@@ -225,7 +232,8 @@ run_one() {  # index name env seed cmd
   # an interrupted or failed earlier attempt leaves a partial run folder: remove it, one folder per run
   while IFS= read -r d; do rm -rf "$d"; done < <(run_dirs_of "$name" "$env" "$seed")
   echo "[$i/${#TODO[@]}] start $name $env seed $seed"
-  (cd "$OUT" && OMP_NUM_THREADS=1 exec bash -c "$cmd") >"$base.log" 2>&1 </dev/null
+  echo "# in $OUT with OMP_NUM_THREADS=1: $cmd" >"$base.log"
+  (cd "$OUT" && OMP_NUM_THREADS=1 exec bash -c "$cmd") >>"$base.log" 2>&1 </dev/null
   rc=$?
   if ((rc == 0)); then
     printf '%s\n' "$cmd" >"$base.done.tmp" && mv "$base.done.tmp" "$base.done"
@@ -239,7 +247,7 @@ run_one() {  # index name env seed cmd
 echo "benchmark.sh: ${#TODO[@]} runs to do ($SKIPPED already done) in $OUT, $WORKERS at a time"
 i=0
 for run in "${TODO[@]}"; do
-  IFS='|' read -r name env seed cmd <<<"$run"
+  IFS='|' read -r name algo env seed cmd <<<"$run"
   while (($(jobs -rp | wc -l) >= WORKERS)); do wait -n 2>/dev/null || sleep 0.2; done
   i=$((i + 1))
   run_one "$i" "$name" "$env" "$seed" "$cmd" &
@@ -248,7 +256,7 @@ wait
 
 FAILED=()
 for run in "${TODO[@]}"; do
-  IFS='|' read -r name env seed cmd <<<"$run"
+  IFS='|' read -r name algo env seed cmd <<<"$run"
   base="$(base_of "$name" "$env" "$seed")"
   [[ -f "$base.done" ]] || FAILED+=("$name $env seed $seed (exit $(cat "$base.failed" 2>/dev/null || echo '?')): $base.log")
 done

@@ -16,8 +16,8 @@ TINY = ["--algos", "ppo trpo", "--envs", "InvertedPendulum-v5", "--seeds", "1-2"
 TINY_FLAGS = ["--num-steps", "128", "--eval-every", "128", "--eval-episodes", "1"]  # passed to every run, after --
 
 
-def bench(*args, timeout=300):
-    env = dict(os.environ, PYTHON=PY)
+def bench(*args, timeout=300, python=PY):
+    env = dict(os.environ, PYTHON=python)
     return subprocess.run([BENCH, *args], capture_output=True, text=True, env=env, timeout=timeout)
 
 
@@ -98,15 +98,20 @@ def test_tiny_sweep_writes_one_run_folder_and_log_per_run(tiny_sweep):
         assert "Traceback" not in log
         done = (out / "logs" / algo / f"InvertedPendulum-v5__{seed}.done").read_text().strip()
         assert done == line(f"{algo}_continuous.py", algo, "InvertedPendulum-v5", seed, 256, *TINY_FLAGS)
+        assert log.splitlines()[0] == f"# in {out} with OMP_NUM_THREADS=1: {done}"
 
 
-def test_rerunning_a_finished_sweep_skips_every_run(tiny_sweep):
+def test_rerunning_a_finished_sweep_skips_every_run(tiny_sweep, tmp_path):
     out, _ = tiny_sweep
     before = run_folders(out)
     again = bench(*TINY, "--out", str(out), "--", *TINY_FLAGS)
     assert again.returncode == 0
     assert "0 runs to do (4 already done)" in again.stdout
     assert run_folders(out) == before
+    # another path to the interpreter (another venv, a moved checkout) is the same run
+    (tmp_path / "python").symlink_to(PY)
+    moved = bench(*TINY, "--out", str(out), "--", *TINY_FLAGS, python=str(tmp_path / "python"))
+    assert "0 runs to do (4 already done)" in moved.stdout
 
 
 def test_a_finished_run_made_by_another_command_is_refused(tiny_sweep):
@@ -164,6 +169,9 @@ def test_a_killed_sweep_resumes_where_it_stopped(tmp_path):
         time.sleep(0.2)
     time.sleep(1.0)
     partial = [n for n in run_folders(tmp_path) if "__ppo__" in n]
+    second = bench(*args, *tail)  # the same folder while the sweep runs: refused, nothing touched
+    assert second.returncode == 2 and second.stderr.startswith("error: another benchmark.sh is running in")
+    assert [n for n in run_folders(tmp_path) if "__ppo__" in n] == partial
     os.kill(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130
