@@ -231,7 +231,7 @@ def seed_counts(runs) -> Dict[str, Tuple[int, int]]:
 
 
 def fmt_count(lo_hi: Tuple[int, int]) -> str:
-    return str(lo_hi[0]) if lo_hi[0] == lo_hi[1] else f"{lo_hi[0]}-{lo_hi[1]}"
+    return str(lo_hi[0]) if lo_hi[0] == lo_hi[1] else f"{lo_hi[0]} to {lo_hi[1]}"
 
 
 def md_table(header: List[str], rows: List[List[str]]) -> List[str]:
@@ -302,7 +302,7 @@ def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_
     counts = seed_counts(runs)
     title = [f"{name}: mean ± {'SE' if band == 'se' else 'std'} over seeds, rolling mean over {window} bin(s) of "
              f"{bin_size} steps",
-             "seeds: " + ", ".join(f"{exp} {fmt_count(counts[exp])}" for exp in exps)]
+             "seeds per env: " + ", ".join(f"{exp} {fmt_count(counts[exp])}" for exp in exps)]
     title = [wrapped for line in title for wrapped in textwrap.wrap(line, int(9 * width))]
     legend_cols = min(len(exps), 2 * ncols)
     legend_inches = 0.3 * math.ceil(len(exps) / legend_cols) + 0.15
