@@ -155,8 +155,12 @@ fi
 SEEDS="$(parse_seeds "$SEEDS")" || exit 2
 [[ -n "${ENVS// /}" ]] || die "--envs is empty"
 : "${OUT:=results/benchmark/${PRESET:-custom}}"
-mkdir -p "$OUT" || die "cannot create --out '$OUT'"
-OUT="$(cd "$OUT" && pwd)"
+if ((DRY_RUN)) && [[ ! -d "$OUT" ]]; then  # a dry run creates nothing
+  [[ "$OUT" == /* ]] || OUT="$PWD/$OUT"
+else
+  mkdir -p "$OUT" || die "cannot create --out '$OUT'"
+  OUT="$(cd "$OUT" && pwd)"
+fi
 
 # the interpreter, as an absolute path: runs start inside $OUT
 PY="${PYTHON:-$(command -v python || command -v python3)}"
@@ -165,10 +169,13 @@ if [[ "$PY" == */* ]]; then PY="$(cd "$(dirname "$PY")" && pwd)/$(basename "$PY"
 
 # ---- the runs of the sweep: one line per run, "config|algo|env|seed|command"
 RUNS=()
+declare -A SEEN=()
 while IFS='|' read -r name algo flags; do
   [[ "$name" != *__* ]] || die "configuration name '$name' must not contain '__'"
   for env in $ENVS; do
     for seed in $SEEDS; do
+      [[ -z "${SEEN[$name|$env|$seed]:-}" ]] || die "$name $env seed $seed is given twice (--algos, --envs or --seeds)"
+      SEEN[$name|$env|$seed]=1
       cmd=("$PY" "$ROOT/${SCRIPT[$algo]}" --exp-name "$name" --env-id "$env" --seed "$seed"
            --total-timesteps "${BUDGET:-$(default_budget "$env")}" --no-progress-bar
            $flags ${ALGO_ARGS[$algo]:-} "${PASSTHROUGH[@]}")

@@ -53,14 +53,14 @@ MUJOCO = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5", "Humanoid-v5"]
      line("ppo_continuous.py", "ppo-no-obs-norm", "HalfCheetah-v5", 4, 1000000, "--no-norm-obs")),
 ])
 def test_dry_run_prints_each_presets_commands(tmp_path, preset, n_runs, configs, example):
-    lines = commands("--preset", preset, "--out", str(tmp_path))
+    lines = commands("--preset", preset, "--out", str(tmp_path / "sweep"))
     assert len(lines) == len(set(lines)) == n_runs
     assert example in lines
     assert {ln.split("--exp-name ")[1].split()[0] for ln in lines} == configs
     envs = {ln.split("--env-id ")[1].split()[0] for ln in lines}
     assert envs == (set(MUJOCO) if preset != "dog" else
                     {f"dm_control/dog-{t}-v0" for t in ("stand", "walk", "trot", "run")})
-    assert not (tmp_path / "runs").exists()  # a dry run runs nothing
+    assert not (tmp_path / "sweep").exists()  # a dry run runs and creates nothing
 
 
 def test_dry_run_applies_the_overrides_in_order(tmp_path):
@@ -201,6 +201,7 @@ def test_a_killed_sweep_resumes_where_it_stopped(tmp_path):
     (["--algos", "ppo", "--gae-lambda", "0.7"], "error: unknown option '--gae-lambda' (script flags go after --"),
     (["--preset", "buffer", "--algos", "sac"], "error: --preset buffer has no configuration of --algos 'sac'"),
     (["--algo-args", "ppo"], "error: --algo-args takes ALGO=FLAGS"),
+    (["--algos", "ppo", "--seeds", "1-2,2"], "error: ppo Hopper-v5 seed 2 is given twice"),
     ([], "error: give --preset NAME or --algos"),
 ])
 def test_bad_input_gives_one_error_line(tmp_path, args, message):
