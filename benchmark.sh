@@ -3,6 +3,7 @@
 # parallel on this machine, one log per run, resumable. The presets are the paper's experiments
 # (Figures 1, 4-9); `plot_results.py <out-dir>` draws their curves and tables. Usage: --help.
 set -uo pipefail
+set -f  # the env, seed and flag lists are split on spaces, never glob-expanded
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 
@@ -87,15 +88,16 @@ preset_configs() {
   esac
 }
 
-parse_seeds() {  # "1-5" | "1 2 3" | "1,2,3" -> "1 2 3 4 5"
-  local s out=() part
+parse_seeds() {  # "1-5" | "1 2 3" | "1,2,3" -> "1 2 3 4 5", as decimal integers (08 is 8, as the scripts read it)
+  local s out=() part lo hi
   s="${1//,/ }"
   for part in $s; do
     if [[ "$part" =~ ^([0-9]+)-([0-9]+)$ ]]; then
-      ((BASH_REMATCH[1] <= BASH_REMATCH[2])) || die "--seeds range '$part' is empty"
-      out+=($(seq "${BASH_REMATCH[1]}" "${BASH_REMATCH[2]}"))
+      lo=$((10#${BASH_REMATCH[1]})) hi=$((10#${BASH_REMATCH[2]}))
+      ((lo <= hi)) || die "--seeds range '$part' is empty"
+      out+=($(seq "$lo" "$hi"))
     elif [[ "$part" =~ ^[0-9]+$ ]]; then
-      out+=("$part")
+      out+=("$((10#$part))")
     else
       die "--seeds takes '1-5', '1 2 3' or '1,2,3', not '$1'"
     fi
@@ -121,6 +123,8 @@ while [[ $# -gt 0 ]]; do
     --out) need "$@"; OUT="$2"; shift 2 ;;
     --algo-args)
       need "$@"; [[ "$2" == *=* ]] || die "--algo-args takes ALGO=FLAGS, e.g. --algo-args 'ppo=--config ours'"
+      k="${2%%=*}"  # never an empty subscript: bash would drop the rest of the arguments
+      [[ -n "$k" && -n "${SCRIPT[$k]:-}" ]] || die "unknown algorithm '$k' in --algo-args (ppo_plus, ppo, trpo, sac)"
       ALGO_ARGS["${2%%=*}"]+=" ${2#*=}"; shift 2 ;;
     --dry-run) DRY_RUN=1; shift ;;
     --) shift; PASSTHROUGH=("$@"); break ;;
@@ -128,8 +132,15 @@ while [[ $# -gt 0 ]]; do
   esac
 done
 
-for a in $ALGOS "${!ALGO_ARGS[@]}"; do
+for a in $ALGOS; do
   [[ -n "${SCRIPT[$a]:-}" ]] || die "unknown algorithm '$a' (ppo_plus, ppo, trpo, sac)"
+done
+# the sweep sets these per run and finds its runs by them: they cannot come from the extra flags
+for f in "${PASSTHROUGH[@]}" ${ALGO_ARGS[@]+${ALGO_ARGS[@]}}; do
+  case "$f" in
+    --exp-name | --exp-name=* | --env-id | --env-id=* | --seed | --seed=*)
+      die "${f%%=*} is set by the sweep: use --algos, --envs and --seeds (or a preset's configurations)" ;;
+  esac
 done
 [[ -n "$PRESET$ALGOS" ]] || die "give --preset NAME or --algos \"ALGO ...\" (see --help)"
 [[ -z "$BUDGET" || "$BUDGET" =~ ^[1-9][0-9]*$ ]] || die "--total-timesteps must be a positive integer, not '$BUDGET'"
@@ -165,7 +176,8 @@ fi
 # the interpreter, as an absolute path: runs start inside $OUT
 PY="${PYTHON:-$(command -v python || command -v python3)}"
 [[ -n "$PY" ]] || die "no python on PATH (activate the virtual environment, or set PYTHON)"
-if [[ "$PY" == */* ]]; then PY="$(cd "$(dirname "$PY")" && pwd)/$(basename "$PY")"; fi
+if [[ "$PY" == */* ]]; then PY="$(cd "$(dirname "$PY")" 2>/dev/null && pwd)/$(basename "$PY")"; fi
+[[ -x "$PY" ]] || PY="$(command -v "$PY")" || die "PYTHON '${PYTHON:-python}' is not an executable"
 
 # ---- the runs of the sweep: one line per run, "config|algo|env|seed|command"
 RUNS=()
@@ -186,7 +198,12 @@ while IFS='|' read -r name algo flags; do
 done <<<"$CONFIGS"
 
 base_of() { echo "$OUT/logs/$1/${2//\//_}__$3"; }           # config env seed -> logs/<config>/<env>__<seed>
-run_dirs_of() { compgen -G "$OUT/runs/${2//\//_}__$1__$3__*"; }  # the run folders a run has written
+run_dirs_of() (  # config env seed -> the run folders that run has written; fails if none
+  set +f
+  local d found=1
+  for d in "$OUT/runs/${2//\//_}__$1__$3__"*; do [[ -d "$d" ]] && echo "$d" && found=0; done
+  return $found
+)
 
 # a run is done when its marker holds the same script and flags (the python and the checkout's path may differ)
 # and its run folder exists
@@ -216,20 +233,23 @@ fi
 if command -v flock >/dev/null; then
   exec 9>"$OUT/.benchmark.lock"
   flock -n 9 || die "another benchmark.sh is running in $OUT"
+else
+  echo "benchmark.sh: warning: no flock here, so nothing stops a second sweep in $OUT at the same time" >&2
 fi
 kill_tree() {  # the process first, so it cannot report its children's deaths, then its children
   local c kids; kids="$(pgrep -P "$1" 2>/dev/null)"
   kill -TERM "$1" 2>/dev/null
   for c in $kids; do kill_tree "$c"; done
 }
-on_signal() {
+on_signal() {  # exit status: 128 + the signal's number
   trap - INT TERM
   local j; for j in $(jobs -p); do kill_tree "$j"; done
   wait
   echo "benchmark.sh: interrupted; finished runs are kept: the same command resumes the sweep" >&2
-  exit 130
+  exit "$1"
 }
-trap on_signal INT TERM
+trap 'on_signal 130' INT
+trap 'on_signal 143' TERM
 
 run_one() {  # index name env seed cmd
   local i="$1" name="$2" env="$3" seed="$4" cmd="$5" base rc start=$SECONDS d

@@ -4,6 +4,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -61,6 +62,45 @@ def test_dry_run_prints_each_presets_commands(tmp_path, preset, n_runs, configs,
     assert envs == (set(MUJOCO) if preset != "dog" else
                     {f"dm_control/dog-{t}-v0" for t in ("stand", "walk", "trot", "run")})
     assert not (tmp_path / "sweep").exists()  # a dry run runs and creates nothing
+
+
+# what each preset configuration changes, as the script's own parser reads its flags
+PRESET_EFFECTS = {
+    "ppo_plus-on-policy-critic": {"off_policy_critic": False}, "ppo_plus-unbounded-actions": {"bounded_actions": False},
+    "ppo_plus-no-entropy": {"entropy": False}, "ppo_plus-no-layernorm": {"layer_norm": False},
+    "ppo_plus-single-critic": {"num_critics": 1}, "ppo_plus-no-gae": {"gae_lambda": 0.0},
+    "ppo_plus-min-target": {"min_target": True},
+    **{f"ppo_plus-lambda{x}": ({"gae_lambda": float(x)} if x != "0.5" else {}) for x in ("0.0", "0.5", "0.7", "0.95")},
+    **{f"ppo-lambda{x}": ({"gae_lambda": float(x)} if x != "0.95" else {}) for x in ("0.0", "0.5", "0.7", "0.95")},
+    **{f"ppo_plus-buffer{b}": ({"buffer_size": b} if b != 50000 else {}) for b in (5000, 10000, 50000, 100000, 200000)},
+    "ppo-no-reward-norm": {"norm_reward": False}, "ppo-no-obs-norm": {"norm_obs": False},
+    "ppo_plus": {}, "ppo": {}, "trpo": {}, "sac": {},
+}
+
+
+def parse_with_the_script(cmd_line):
+    """A printed command line -> the script's Args, parsed as the script parses its command line."""
+    import importlib
+
+    import tyro
+    words = cmd_line.split()
+    module = importlib.import_module(Path(words[1]).stem)
+    argv = words[2:]
+    return module.parse_args(argv) if hasattr(module, "parse_args") else tyro.cli(module.Args, args=argv)
+
+
+@pytest.mark.parametrize("preset", ["mujoco", "ablations", "lambda", "buffer", "ppo-sensitivity"])
+def test_each_preset_configuration_changes_only_what_it_names(tmp_path, preset):
+    seen = {}
+    for ln in commands("--preset", preset, "--envs", "Hopper-v5", "--seeds", "3", "--out", str(tmp_path)):
+        exp = ln.split("--exp-name ")[1].split()[0]
+        args = vars(parse_with_the_script(ln))
+        base = vars(parse_with_the_script(ln.split(" --no-progress-bar")[0] + " --no-progress-bar"))
+        changed = {k: v for k, v in args.items() if base[k] != v}
+        assert changed == PRESET_EFFECTS[exp], exp
+        assert (args["exp_name"], args["env_id"], args["seed"], args["progress_bar"]) == (exp, "Hopper-v5", 3, False)
+        seen[exp] = True
+    assert len(seen) == {"mujoco": 4, "ablations": 8, "lambda": 8, "buffer": 5, "ppo-sensitivity": 5}[preset]
 
 
 def test_dry_run_applies_the_overrides_in_order(tmp_path):
@@ -154,6 +194,91 @@ def test_a_failed_run_is_reported_and_the_others_finish(tmp_path):
     assert "1 runs to do (1 already done)" in retry.stdout
 
 
+FAKE = """#!{python}
+# stands in for the interpreter: records how it was started, makes its run folder as the scripts do, sleeps
+import json, os, sys, time
+argv = sys.argv[1:]
+val = lambda flag: argv[argv.index(flag) + 1]
+record = lambda **kw: open(os.environ["FAKE_RECORD"], "a").write(json.dumps(dict(pid=os.getpid(), **kw)) + "\\n")
+start = time.time()
+record(event="start", argv=argv, omp=os.environ.get("OMP_NUM_THREADS"), cwd=os.getcwd(), time=start)
+os.makedirs(f"runs/{{val('--env-id').replace('/', '_')}}__{{val('--exp-name')}}__{{val('--seed')}}__{{int(start * 1e6)}}")
+time.sleep(float(os.environ.get("FAKE_SLEEP", "0.4")))
+record(event="end", time=time.time())
+"""
+
+
+@pytest.fixture
+def fake_python(tmp_path):
+    """(path of a stand-in interpreter, its records file): sweeps in seconds, with no training."""
+    fake, records = tmp_path / "fake-python", tmp_path / "records.jsonl"
+    fake.write_text(FAKE.format(python=PY))
+    fake.chmod(0o755)
+    return fake, records
+
+
+def read_records(records):
+    import json
+    return [json.loads(ln) for ln in records.read_text().splitlines()] if records.exists() else []
+
+
+def fake_env(fake, records, **extra):
+    return dict(os.environ, PYTHON=str(fake), FAKE_RECORD=str(records), **extra)
+
+
+def test_runs_in_parallel_up_to_the_worker_limit_with_one_thread_and_flags_intact(tmp_path, fake_python):
+    fake, records = fake_python
+    out = tmp_path / "sweep"
+    res = subprocess.run([BENCH, "--algos", "ppo trpo", "--envs", "Hopper-v5", "--seeds", "1-3", "--workers", "2",
+                          "--out", str(out), "--", "--wandb-entity", "a b", "--wandb-project-name", "x$y|z*"],
+                         capture_output=True, text=True, env=fake_env(fake, records, OMP_NUM_THREADS="8"), timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    recs = read_records(records)
+    starts = [r for r in recs if r["event"] == "start"]
+    assert len(starts) == 6
+    for r in starts:
+        assert r["omp"] == "1" and r["cwd"] == str(out)
+        assert r["argv"][-4:] == ["--wandb-entity", "a b", "--wandb-project-name", "x$y|z*"]
+    # at most --workers at once, and that many do run together
+    events = sorted((r["time"], +1 if r["event"] == "start" else -1) for r in recs)
+    running = np.cumsum([e for _, e in events])
+    assert running.max() == 2
+
+
+def test_a_retry_removes_only_its_own_partial_folder(tmp_path, fake_python):
+    fake, records = fake_python
+    out = tmp_path / "sweep"
+    others = ["Hopper-v5__ppo__10__5", "Hopper-v5__ppo_plus__1__5", "Hopper-v5__ppo__11__5", "Walker2d-v5__ppo__1__5"]
+    for name in ["Hopper-v5__ppo__1__5", *others]:  # the first is an interrupted attempt of the run below
+        (out / "runs" / name).mkdir(parents=True)
+    res = subprocess.run([BENCH, "--algos", "ppo", "--envs", "Hopper-v5", "--seeds", "1", "--out", str(out)],
+                         capture_output=True, text=True, env=fake_env(fake, records), timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    names = run_folders(out)
+    assert [n for n in names if n not in others] != ["Hopper-v5__ppo__1__5"]
+    assert len([n for n in names if n.startswith("Hopper-v5__ppo__1__")]) == 1
+    assert set(others) <= set(names)
+
+
+def test_ctrl_c_stops_every_run_of_the_sweep(tmp_path, fake_python):
+    fake, records = fake_python
+    proc = subprocess.Popen([BENCH, "--algos", "ppo", "--envs", "Hopper-v5", "--seeds", "1-4", "--workers", "2",
+                             "--out", str(tmp_path / "sweep")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=fake_env(fake, records, FAKE_SLEEP="60"), start_new_session=True)
+    deadline = time.monotonic() + 60
+    while len(read_records(records)) < 2:
+        assert time.monotonic() < deadline and proc.poll() is None, "the runs never started"
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole foreground group
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "interrupted" in err
+    for r in read_records(records):
+        with pytest.raises(ProcessLookupError):
+            os.kill(r["pid"], 0)
+    assert len(read_records(records)) == 2  # no run started after the interrupt, none finished
+    assert not list((tmp_path / "sweep" / "logs").glob("*/*.done"))
+
+
 def test_a_killed_sweep_resumes_where_it_stopped(tmp_path):
     """Kill the sweep while its second run trains; the rerun skips the first and redoes the second, whose partial
     run folder is replaced, so each run keeps exactly one folder."""
@@ -174,7 +299,7 @@ def test_a_killed_sweep_resumes_where_it_stopped(tmp_path):
     assert [n for n in run_folders(tmp_path) if "__ppo__" in n] == partial
     os.kill(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130
+    assert proc.returncode == 143
     assert "interrupted" in err
     assert not (tmp_path / "logs" / "ppo" / "InvertedPendulum-v5__97.done").exists()
     # no training process outlives the sweep
@@ -202,9 +327,26 @@ def test_a_killed_sweep_resumes_where_it_stopped(tmp_path):
     (["--preset", "buffer", "--algos", "sac"], "error: --preset buffer has no configuration of --algos 'sac'"),
     (["--algo-args", "ppo"], "error: --algo-args takes ALGO=FLAGS"),
     (["--algos", "ppo", "--seeds", "1-2,2"], "error: ppo Hopper-v5 seed 2 is given twice"),
+    (["--algos", "ppo", "--seeds", "1 01"], "error: ppo Hopper-v5 seed 1 is given twice"),
+    (["--algos", "ppo", "--algo-args", "=x", "--seeds", "1"], "error: unknown algorithm '' in --algo-args"),
+    (["--algos", "ppo", "--algo-args", "sac=--tau 0.1", "--algo-args", "dqn=--x 1"], "error: unknown algorithm 'dqn'"),
+    (["--algos", "ppo", "--", "--seed", "7"], "error: --seed is set by the sweep"),
+    (["--algos", "ppo", "--algo-args", "ppo=--exp-name=x"], "error: --exp-name is set by the sweep"),
+    (["--algos", "ppo", "--", "--env-id", "Ant-v5"], "error: --env-id is set by the sweep"),
     ([], "error: give --preset NAME or --algos"),
 ])
 def test_bad_input_gives_one_error_line(tmp_path, args, message):
     res = bench("--dry-run", "--out", str(tmp_path), *args)
     assert res.returncode == 2
     assert res.stderr.count("\n") == 1 and res.stderr.startswith(message), res.stderr
+
+
+def test_a_missing_interpreter_is_one_error_line(tmp_path):
+    res = bench("--algos", "ppo", "--out", str(tmp_path), python=str(tmp_path / "nope"))
+    assert res.returncode == 2 and res.stderr == f"error: PYTHON '{tmp_path / 'nope'}' is not an executable\n"
+    assert not (tmp_path / "logs").exists()
+
+
+def test_seeds_are_read_as_decimal_integers(tmp_path):
+    lines = commands("--algos", "ppo", "--seeds", "08-10,011", "--out", str(tmp_path))
+    assert [ln.split("--seed ")[1].split()[0] for ln in lines] == ["8", "9", "10", "11"]
