@@ -46,6 +46,8 @@ class Args:
     """the number of bootstrap resamples of the aggregate's 95% confidence interval"""
     seed: int = 0
     """seed of the bootstrap"""
+    include_unfinished: bool = False
+    """in a benchmark.sh sweep, also use runs without a `logs/<config>/<env>__<seed>.done` (running, failed, killed)"""
 
 
 class RunName(NamedTuple):
@@ -135,6 +137,17 @@ def load_runs(run_root: Path, key: str) -> Dict[Tuple[str, str, int], Run]:
     if missing:
         warn(f"skipped {len(missing)} run(s) in {run_root} without {key!r}: {', '.join(missing)}")
     return runs
+
+
+def finished_only(runs: Dict[Tuple[str, str, int], Run], logs: Path) -> Dict[Tuple[str, str, int], Run]:
+    """The runs of a benchmark.sh sweep that finished, i.e. have `logs/<exp>/<env>__<seed>.done`; a running, failed
+    or killed run would otherwise enter the tables with a last evaluation that is not its final one."""
+    kept = {k: r for k, r in runs.items() if (logs / k[1] / f"{k[0]}__{k[2]}.done").is_file()}
+    left = sorted(set(runs) - set(kept))
+    if left:
+        warn(f"left out {len(left)} unfinished run(s), with no .done in {logs} (--include-unfinished keeps them): "
+             + ", ".join(f"{env} {exp} seed {seed}" for env, exp, seed in left))
+    return kept
 
 
 # ---------------------------------------------------------------- maths
@@ -356,8 +369,12 @@ def main(argv=None) -> List[Path]:
         if any(out.resolve() == o.resolve() and name == n for _, n, o in targets):
             raise SystemExit(f"error: two DIRs named {name!r} would write the same {out / name}.png")
         runs = load_runs(run_root, args.key)
+        logs = run_root.parent / "logs"
+        if run_root.name == "runs" and logs.is_dir() and not args.include_unfinished:
+            runs = finished_only(runs, logs)
         if not runs:
-            raise SystemExit(f"error: no runs with {args.key!r} in {run_root}")
+            raise SystemExit(f"error: no runs with {args.key!r} in {run_root}"
+                             + ("" if args.include_unfinished else " (unfinished runs of a sweep need --include-unfinished)"))
         targets.append((runs, name, out))
     written = []
     for runs, name, out in targets:

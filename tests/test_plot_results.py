@@ -52,8 +52,12 @@ def sweep(tmp_path_factory):
                           [value(env, exp, seed, k) for k in range(1, 6)])
     write_run(runs, "Hopper-v5__ppo_plus__1__1765600000", PLUS_STEPS, [1e6] * 5)  # an older run, rerun since
     write_run(runs, "scratch", PLUS_STEPS, [-1e6] * 5)
-    (d / "logs").mkdir()
-    (d / "logs" / "Hopper-v5__ppo__1.log").write_text("training log\n")
+    for env in ENVS:  # benchmark.sh's markers of finished runs
+        for exp in EXPS:
+            (d / "logs" / exp).mkdir(parents=True, exist_ok=True)
+            for seed in SEEDS:
+                (d / "logs" / exp / f"{env}__{seed}.done").write_text("cmd\n")
+    (d / "logs" / "ppo" / "Hopper-v5__1.log").write_text("training log\n")
     return d
 
 
@@ -123,7 +127,6 @@ def test_bin_and_smooth_by_hand():
     np.testing.assert_allclose(smooth3, [1.5, 2.25, 3.0, 4.5])
     _, wide = pr.bin_and_smooth(steps, values, 20000, 100)  # min periods 1: a plain running mean
     np.testing.assert_allclose(wide, np.cumsum(raw) / np.arange(1, 5))
-    # round half to even, like Python's round(step / bin_size)
     assert pr.bin_and_smooth([10000, 30000], [0.0, 0.0], 20000, 1)[0].tolist() == [20000, 40000]  # halves go up
 
 
@@ -307,3 +310,24 @@ def test_one_line_errors(tmp_path, flags, message):
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("error:") and message in last, proc.stderr
     assert not list(tmp_path.glob("*.png")) and not list(tmp_path.glob("*.md"))
+
+
+def test_unfinished_sweep_runs_are_left_out_unless_asked(tmp_path, capsys):
+    d = tmp_path / "partial"
+    for seed, finished in ((1, True), (2, True), (3, False)):  # seed 3 is still running (or failed)
+        write_run(d / "runs", f"Hopper-v5__ppo__{seed}__1", PLUS_STEPS[: 5 if finished else 2], [10.0 * seed] * 5)
+        if finished:
+            (d / "logs" / "ppo").mkdir(parents=True, exist_ok=True)
+            (d / "logs" / "ppo" / f"Hopper-v5__{seed}.done").write_text("cmd\n")
+    pr.main([str(d), "--resamples", "100"])
+    err = capsys.readouterr().err
+    assert "left out 1 unfinished run(s)" in err and "Hopper-v5 ppo seed 3" in err
+    assert "| ppo | 15.0 ± 5.0 (2) |" in (d / "partial.md").read_text()
+    pr.main([str(d), "--resamples", "100", "--include-unfinished"])
+    assert "| ppo | 20.0 ± 5.8 (3) |" in (d / "partial.md").read_text()
+
+
+def test_the_interval_is_stratified_by_env():
+    """Resampling within each env keeps one 0 and one 1 env, so every resample's IQM is 0.5; a bootstrap that pooled
+    the envs would spread."""
+    assert pr.iqm_with_ci([np.zeros(4), np.ones(4)], resamples=500) == (0.5, 0.5, 0.5)
