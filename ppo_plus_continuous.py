@@ -45,7 +45,7 @@ class Args:
     eval_checkpoint: Optional[str] = None
     """path of a saved model: evaluate it deterministically for --eval-episodes episodes and exit"""
     progress_bar: bool = True
-    """whether to show a progress bar with step, SPS and the last return"""
+    """whether to show a progress bar with step, SPS and the last return; without it, one line per evaluation"""
 
     # Algorithm specific arguments (defaults: the paper's Table 2)
     env_id: str = "Hopper-v5"
@@ -601,6 +601,9 @@ def train(args: Args, device):
             writer.add_scalar("eval/episodic_return", np.mean(eval_returns), global_step)
             writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
             eval_history.append((global_step, float(np.mean(eval_returns))))
+            if not args.progress_bar:  # without a bar, one line per evaluation (benchmark.sh's logs)
+                print(f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
+                      f"SPS={int(global_step / (time.time() - start_time))}", flush=True)
             while next_eval <= global_step:
                 next_eval += args.eval_every
         bar.update(args.num_steps)

@@ -48,7 +48,7 @@ class Args:
     eval_checkpoint: Optional[str] = None
     """path of a saved model: evaluate it deterministically for --eval-episodes episodes and exit"""
     progress_bar: bool = True
-    """whether to show a progress bar with step, SPS and the last return"""
+    """whether to show a progress bar with step, SPS and the last return; without it, one line per evaluation"""
 
     # Algorithm specific arguments (defaults: CleanRL's sac_continuous_action.py)
     env_id: str = "Hopper-v5"
@@ -521,6 +521,9 @@ def train(args: Args, device):
             writer.add_scalar("eval/episodic_return", np.mean(eval_returns), done_steps)
             writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), done_steps)
             eval_history.append((done_steps, float(np.mean(eval_returns))))
+            if not args.progress_bar:  # without a bar, one line per evaluation (benchmark.sh's logs)
+                print(f"global_step={done_steps} eval/episodic_return={np.mean(eval_returns):.2f} "
+                      f"SPS={int(done_steps / (time.time() - start_time))}", flush=True)
             while next_eval <= done_steps:
                 next_eval += args.eval_every
     bar.close()

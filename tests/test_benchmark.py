@@ -139,6 +139,24 @@ def test_tiny_sweep_writes_one_run_folder_and_log_per_run(tiny_sweep):
         done = (out / "logs" / algo / f"InvertedPendulum-v5__{seed}.done").read_text().strip()
         assert done == line(f"{algo}_continuous.py", algo, "InvertedPendulum-v5", seed, 256, *TINY_FLAGS)
         assert log.splitlines()[0] == f"# in {out} with OMP_NUM_THREADS=1: {done}"
+        # with no progress bar the script prints one line per evaluation
+        assert [ln.split()[0] for ln in log.splitlines() if "eval/episodic_return=" in ln] == \
+            ["global_step=128", "global_step=256"]
+
+
+def test_ppo_plus_and_sac_run_in_a_sweep_too(tmp_path):
+    res = bench("--algos", "ppo_plus sac", "--envs", "InvertedPendulum-v5", "--seeds", "1", "--total-timesteps", "400",
+                "--out", str(tmp_path),
+                "--algo-args", "ppo_plus=--num-steps 200 --minibatch-size 100 --buffer-size 400",
+                "--algo-args", "sac=--learning-starts 100 --batch-size 32", "--", "--eval-every", "200",
+                "--eval-episodes", "1")
+    assert res.returncode == 0, res.stdout + res.stderr
+    for algo in ("ppo_plus", "sac"):
+        [run] = (tmp_path / "runs").glob(f"InvertedPendulum-v5__{algo}__1__*")
+        assert [step for step, _ in read_scalars(run)["eval/episodic_return"]] == [200, 400]
+        log = (tmp_path / "logs" / algo / "InvertedPendulum-v5__1.log").read_text()
+        assert [ln.split()[0] for ln in log.splitlines() if "eval/episodic_return=" in ln] == \
+            ["global_step=200", "global_step=400"]
 
 
 def test_rerunning_a_finished_sweep_skips_every_run(tiny_sweep, tmp_path):
