@@ -119,6 +119,11 @@ def tiny_sweep(tmp_path_factory):
     return out, first
 
 
+def eval_steps_in_log(log):
+    """The steps of the per-evaluation lines a script prints without a progress bar."""
+    return [ln.split()[0] for ln in log.splitlines() if "eval/episodic_return=" in ln]
+
+
 def run_folders(out):
     return sorted(p.name for p in (out / "runs").iterdir())
 
@@ -140,8 +145,7 @@ def test_tiny_sweep_writes_one_run_folder_and_log_per_run(tiny_sweep):
         assert done == line(f"{algo}_continuous.py", algo, "InvertedPendulum-v5", seed, 256, *TINY_FLAGS)
         assert log.splitlines()[0] == f"# in {out} with OMP_NUM_THREADS=1: {done}"
         # with no progress bar the script prints one line per evaluation
-        assert [ln.split()[0] for ln in log.splitlines() if "eval/episodic_return=" in ln] == \
-            ["global_step=128", "global_step=256"]
+        assert eval_steps_in_log(log) == ["global_step=128", "global_step=256"]
 
 
 def test_ppo_plus_and_sac_run_in_a_sweep_too(tmp_path):
@@ -155,8 +159,7 @@ def test_ppo_plus_and_sac_run_in_a_sweep_too(tmp_path):
         [run] = (tmp_path / "runs").glob(f"InvertedPendulum-v5__{algo}__1__*")
         assert [step for step, _ in read_scalars(run)["eval/episodic_return"]] == [200, 400]
         log = (tmp_path / "logs" / algo / "InvertedPendulum-v5__1.log").read_text()
-        assert [ln.split()[0] for ln in log.splitlines() if "eval/episodic_return=" in ln] == \
-            ["global_step=200", "global_step=400"]
+        assert eval_steps_in_log(log) == ["global_step=200", "global_step=400"]
 
 
 def test_rerunning_a_finished_sweep_skips_every_run(tiny_sweep, tmp_path):
