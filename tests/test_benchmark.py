@@ -276,9 +276,9 @@ def test_a_retry_removes_only_its_own_partial_folder(tmp_path, fake_python):
                          capture_output=True, text=True, env=fake_env(fake, records), timeout=120)
     assert res.returncode == 0, res.stdout + res.stderr
     names = run_folders(out)
-    assert [n for n in names if n not in others] != ["Hopper-v5__ppo__1__5"]
-    assert len([n for n in names if n.startswith("Hopper-v5__ppo__1__")]) == 1
-    assert set(others) <= set(names)
+    assert "Hopper-v5__ppo__1__5" not in names  # the partial attempt is gone ...
+    assert len([n for n in names if n.startswith("Hopper-v5__ppo__1__")]) == 1  # ... replaced by the new run
+    assert set(others) <= set(names)  # and no other run's folder was touched
 
 
 def test_ctrl_c_stops_every_run_of_the_sweep(tmp_path, fake_python):
