@@ -29,6 +29,18 @@ is skipped next time, so rerunning the same command resumes a killed or partly f
   --dry-run             print the commands that would run, run nothing
   -- FLAGS              everything after -- is passed to every run, after the preset's flags
 
+on a Slurm cluster, instead of running here
+  --slurm               write an sbatch job array, one task per run not yet done, and submit it (prints the job id);
+                        with --dry-run, write the script and its manifest but submit nothing
+  --partition P  --cpus-per-task N (default 1; the run's OMP_NUM_THREADS)  --time T (HH:MM:SS or D-HH:MM:SS)
+  --mem M (megabytes, or 4G)  --gpus G (a count, or TYPE:COUNT)              the array tasks' sbatch options
+  --sbatch-args "OPTS"  more sbatch options, each one word (e.g. "--account=rrg-me --qos=normal")
+  --workers N           with --slurm: at most N tasks of the array at once (--array=1-K%N); no limit by default
+The script goes to <out>/slurm/<time>/array.sbatch; its task i runs line i of manifest beside it
+("config|algo|env|seed|command") through `benchmark.sh --slurm-task`, with the same log and .done marker as a
+local run, so `plot_results.py <out>` reads a cluster's sweep as it reads a local one, and rerunning the same
+command submits only the runs that are missing. A run still queued in an array of <out> is not started again.
+
 presets (config: flags)                                              envs                 seeds
   mujoco           Fig. 4: ppo_plus, ppo, trpo, sac: their defaults       5 MuJoCo-v5 tasks    1-10
   dog              Fig. 5: ppo_plus, ppo, trpo, sac                       4 Dog tasks          1-10
@@ -45,6 +57,7 @@ examples
   ./benchmark.sh --preset ablations --envs Hopper-v5 --seeds 1-3 --total-timesteps 200000
   ./benchmark.sh --preset lambda --dry-run
   ./benchmark.sh --algos ppo --envs Ant-v5 --out results/benchmark/ppo-ours -- --config ours
+  ./benchmark.sh --preset mujoco --slurm --partition cpu --time 2-00:00:00 --mem 4G
 The python that runs the scripts is $PYTHON if set, else the `python` on PATH.
 EOF
 }
@@ -106,9 +119,104 @@ parse_seeds() {  # "1-5" | "1 2 3" | "1,2,3" -> "1 2 3 4 5", as decimal integers
   echo "${out[*]}"
 }
 
+# ---- one run, as a local sweep and a Slurm array task both run it: its log, its .done or .failed marker, and a
+# clean slate for a retry
+base_of() { echo "$OUT/logs/$1/${2//\//_}__$3"; }           # config env seed -> logs/<config>/<env>__<seed>
+run_dirs_of() (  # config env seed -> the run folders that run has written; fails if none
+  set +f
+  local d found=1
+  for d in "$OUT/runs/${2//\//_}__$1__$3__"*; do [[ -d "$d" ]] && echo "$d" && found=0; done
+  return $found
+)
+run_one() {  # label threads where name env seed cmd -> the run's exit status
+  local label="$1" threads="$2" where="$3" name="$4" env="$5" seed="$6" cmd="$7" base rc start=$SECONDS d
+  base="$(base_of "$name" "$env" "$seed")"
+  mkdir -p "$(dirname "$base")"
+  rm -f "$base.failed" "$base.done"
+  # an interrupted or failed earlier attempt leaves a partial run folder: remove it, one folder per run
+  while IFS= read -r d; do rm -rf "$d"; done < <(run_dirs_of "$name" "$env" "$seed")
+  echo "[$label] start $name $env seed $seed"
+  echo "# in $OUT$where with OMP_NUM_THREADS=$threads: $cmd" >"$base.log"
+  (cd "$OUT" && OMP_NUM_THREADS="$threads" exec bash -c "$cmd") >>"$base.log" 2>&1 </dev/null
+  rc=$?
+  if ((rc == 0)); then
+    printf '%s\n' "$cmd" >"$base.done.tmp" && mv "$base.done.tmp" "$base.done"
+    echo "[$label] done  $name $env seed $seed ($((SECONDS - start)) s)"
+  else
+    echo "$rc" >"$base.failed"
+    echo "[$label] FAILED $name $env seed $seed (exit $rc): $base.log"
+  fi
+  return $rc
+}
+# a run is done when its marker holds the same script and flags (the python and the checkout's path may differ)
+# and its run folder exists; a marker of another command stops everything
+is_done() {  # algo name env seed cmd
+  local base script done_cmd
+  base="$(base_of "$2" "$3" "$4")"
+  [[ -f "$base.done" ]] && run_dirs_of "$2" "$3" "$4" >/dev/null || return 1
+  script="/${SCRIPT[$1]} " done_cmd="$(cat "$base.done")"
+  if [[ "$done_cmd" != *"$script"* || "${done_cmd##*"$script"}" != "${5##*"$script"}" ]]; then
+    die "$OUT already holds $2 $3 seed $4, made by another command ($base.done); use another --out, or delete that run"
+  fi
+}
+
+# an array task of --slurm (its sbatch script calls this): run line I of the manifest
+if [[ "${1:-}" == --slurm-task ]]; then
+  [[ $# -eq 4 && "$4" =~ ^[1-9][0-9]*$ ]] || die "--slurm-task takes OUT MANIFEST INDEX (the array script of --slurm calls it)"
+  OUT="$2" task="$(sed -n "${4}p" "$3" 2>/dev/null)"
+  [[ -n "$task" ]] || die "no line $4 in the manifest '$3'"
+  IFS='|' read -r name algo env seed cmd <<<"$task"
+  # a requeued task, or a script submitted again by hand, leaves a finished run alone
+  if is_done "$algo" "$name" "$env" "$seed" "$cmd"; then echo "[$4] $name $env seed $seed is already done"; exit 0; fi
+  run_one "$4/$(wc -l <"$3")" "${SLURM_CPUS_PER_TASK:-1}" \
+    " on ${SLURMD_NODENAME:-$HOSTNAME}, Slurm job ${SLURM_ARRAY_JOB_ID:-?}_$4" "$name" "$env" "$seed" "$cmd"
+  exit
+fi
+
+warn() { echo "benchmark.sh: warning: $*" >&2; }
+lock_out() {  # one benchmark.sh at a time per sweep folder: two would delete each other's partial runs
+  command -v flock >/dev/null || { warn "no flock here, so nothing stops a second sweep in $OUT at the same time"; return; }
+  { exec 9>"$OUT/.benchmark.lock"; } 2>/dev/null || die "cannot write $OUT/.benchmark.lock"
+  flock -n -E 75 9 2>/dev/null
+  case $? in
+    0) ;;
+    75) die "another benchmark.sh is running in $OUT" ;;
+    *) warn "flock does not work in $OUT (a file system without locks?), so nothing stops a second sweep there at the same time" ;;
+  esac
+}
+refuse_queued_runs() {  # a run of the sweep still queued or running in an array of this folder must not start again
+  [[ -d "$OUT/slurm" ]] && command -v squeue >/dev/null || return 0
+  local listed job script here name env seed run
+  local -A queued=()
+  here="$(cd "$OUT" && pwd -P)/slurm/"  # squeue names the script by the path it was submitted with
+  listed="$(squeue -h -u "$(id -un 2>/dev/null || echo "${USER:-}")" -o '%F|%o' 2>/dev/null)" ||
+    { warn "squeue failed, so runs of $OUT still queued in Slurm cannot be left out"; return 0; }
+  while IFS='|' read -r job script; do
+    [[ -n "$script" && "$(cd "$(dirname "$script")" 2>/dev/null && pwd -P)/" == "$here"* ]] || continue
+    while IFS='|' read -r name _ env seed _; do
+      queued["$name|$env|$seed"]="$job $script"
+    done <"$(dirname "$script")/manifest"
+  done <<<"$listed"
+  for run in "${TODO[@]}"; do
+    IFS='|' read -r name _ env seed _ <<<"$run"
+    [[ -z "${queued[$name|$env|$seed]:-}" ]] || {
+      set -- ${queued[$name|$env|$seed]}
+      die "$name $env seed $seed is still in the queue, in Slurm job $1 ($2): wait for it (squeue -j $1) or cancel it (scancel $1)"
+    }
+  done
+  return 0
+}
+
 # ---- arguments
-PRESET="" ALGOS="" ENVS="" SEEDS="" BUDGET="" WORKERS="" OUT="" DRY_RUN=0
-declare -A ALGO_ARGS=()
+PRESET="" ALGOS="" ENVS="" SEEDS="" BUDGET="" WORKERS="" OUT="" DRY_RUN=0 SLURM=0 SBATCH_ARGS=""
+ARGV=("$@")
+declare -A ALGO_ARGS=() SB=()
+# the array tasks' sbatch options: the form each takes
+declare -A SB_FORM=([partition]='^[A-Za-z0-9_.,-]+$' [cpus-per-task]='^[1-9][0-9]*$' [mem]='^[0-9]+[KMGTkmgt]?$'
+                    [time]='^(([0-9]+-)?[0-9]+(:[0-9]+){0,2}|UNLIMITED|INFINITE)$' [gpus]='^([A-Za-z0-9_.-]+:)?[1-9][0-9]*$')
+declare -A SB_HINT=([partition]="a partition name (or several, comma-separated)" [cpus-per-task]="a positive integer"
+                    [mem]="megabytes, or a number with K, M, G or T (0: all of a node's)" [time]="MM, HH:MM:SS or D-HH:MM:SS"
+                    [gpus]="a count, or TYPE:COUNT")
 PASSTHROUGH=()
 need() { [[ $# -ge 2 && -n "$2" ]] || die "$1 needs a value"; }
 while [[ $# -gt 0 ]]; do
@@ -127,6 +235,9 @@ while [[ $# -gt 0 ]]; do
       [[ -n "$k" && -n "${SCRIPT[$k]:-}" ]] || die "unknown algorithm '$k' in --algo-args (ppo_plus, ppo, trpo, sac)"
       ALGO_ARGS["${2%%=*}"]+=" ${2#*=}"; shift 2 ;;
     --dry-run) DRY_RUN=1; shift ;;
+    --slurm) SLURM=1; shift ;;
+    --partition | --cpus-per-task | --time | --mem | --gpus) need "$@"; SB["${1#--}"]="$2"; shift 2 ;;
+    --sbatch-args) need "$@"; SBATCH_ARGS+=" $2"; shift 2 ;;
     --) shift; PASSTHROUGH=("$@"); break ;;
     *) die "unknown option '$1' (script flags go after --; see --help)" ;;
   esac
@@ -144,8 +255,24 @@ for f in "${PASSTHROUGH[@]}" ${ALGO_ARGS[@]+${ALGO_ARGS[@]}}; do
 done
 [[ -n "$PRESET$ALGOS" ]] || die "give --preset NAME or --algos \"ALGO ...\" (see --help)"
 [[ -z "$BUDGET" || "$BUDGET" =~ ^[1-9][0-9]*$ ]] || die "--total-timesteps must be a positive integer, not '$BUDGET'"
-if [[ -z "$WORKERS" ]]; then WORKERS="$(nproc 2>/dev/null || getconf _NPROCESSORS_ONLN 2>/dev/null || echo 1)"; fi
-[[ "$WORKERS" =~ ^[1-9][0-9]*$ ]] || die "--workers must be a positive integer, not '$WORKERS'"
+if [[ -z "$WORKERS" ]] && ((!SLURM)); then WORKERS="$(nproc 2>/dev/null || getconf _NPROCESSORS_ONLN 2>/dev/null || echo 1)"; fi
+[[ -z "$WORKERS" || "$WORKERS" =~ ^[1-9][0-9]*$ ]] || die "--workers must be a positive integer, not '$WORKERS'"
+for k in "${!SB[@]}"; do
+  ((SLURM)) || die "--$k is an option of the Slurm jobs: it needs --slurm"
+  [[ "${SB[$k]}" =~ ${SB_FORM[$k]} ]] || die "--$k takes ${SB_HINT[$k]}, not '${SB[$k]}'"
+done
+# what sbatch's #SBATCH parser reads otherwise than the shell: a comment, an escape, quotes (and % in --output)
+sbatch_safe() { [[ "$1" != *[%#\\\'\"]* ]]; }
+for o in $SBATCH_ARGS; do
+  ((SLURM)) || die "--sbatch-args needs --slurm"
+  [[ "$o" == -* ]] || die "--sbatch-args takes sbatch options of one word each, such as --account=NAME, not '$o'"
+  sbatch_safe "$o" || die "--sbatch-args cannot hold % # \\ ' or \" (sbatch reads them in its own way): '$o'"
+  k="${o%%=*}"  # sbatch takes an unambiguous prefix of a long option: --arr is --array
+  for own in array output error chdir; do
+    [[ ${#k} -gt 3 && "--$own" == "$k"* ]] && die "--sbatch-args cannot set $k (--$own): --slurm sets the array, its output and its folder"
+  done
+  [[ "$o" != -[aoeD]* ]] || die "--sbatch-args cannot set ${o:0:2}: --slurm sets the array, its output and its folder"
+done
 
 if [[ -n "$PRESET" ]]; then
   CONFIGS="$(preset_configs "$PRESET")" || exit 2
@@ -166,12 +293,14 @@ fi
 SEEDS="$(parse_seeds "$SEEDS")" || exit 2
 [[ -n "${ENVS// /}" ]] || die "--envs is empty"
 : "${OUT:=results/benchmark/${PRESET:-custom}}"
-if ((DRY_RUN)) && [[ ! -d "$OUT" ]]; then  # a dry run creates nothing
+if ((DRY_RUN && !SLURM)) && [[ ! -d "$OUT" ]]; then  # a local dry run creates nothing
   [[ "$OUT" == /* ]] || OUT="$PWD/$OUT"
 else
-  mkdir -p "$OUT" || die "cannot create --out '$OUT'"
+  mkdir -p "$OUT" 2>/dev/null || die "cannot create --out '$OUT'"
   OUT="$(cd "$OUT" && pwd)"
 fi
+((!SLURM)) || { [[ "$OUT" != *[[:space:]]* ]] && sbatch_safe "$OUT"; } ||
+  die "--slurm needs an --out path without spaces, % # \\ ' or \" (sbatch reads them in its own way), not '$OUT'"
 
 # the interpreter, as an absolute path: runs start inside $OUT
 PY="${PYTHON:-$(command -v python || command -v python3)}"
@@ -197,30 +326,72 @@ while IFS='|' read -r name algo flags; do
   done
 done <<<"$CONFIGS"
 
-base_of() { echo "$OUT/logs/$1/${2//\//_}__$3"; }           # config env seed -> logs/<config>/<env>__<seed>
-run_dirs_of() (  # config env seed -> the run folders that run has written; fails if none
-  set +f
-  local d found=1
-  for d in "$OUT/runs/${2//\//_}__$1__$3__"*; do [[ -d "$d" ]] && echo "$d" && found=0; done
-  return $found
-)
-
-# a run is done when its marker holds the same script and flags (the python and the checkout's path may differ)
-# and its run folder exists
 TODO=() SKIPPED=0
 for run in "${RUNS[@]}"; do
   IFS='|' read -r name algo env seed cmd <<<"$run"
-  base="$(base_of "$name" "$env" "$seed")"
-  if [[ -f "$base.done" ]] && run_dirs_of "$name" "$env" "$seed" >/dev/null; then
-    script="/${SCRIPT[$algo]} " done_cmd="$(cat "$base.done")"
-    if [[ "$done_cmd" != *"$script"* || "${done_cmd##*"$script"}" != "${cmd##*"$script"}" ]]; then
-      die "$OUT already holds $name $env seed $seed, made by another command ($base.done); use another --out, or delete that run"
-    fi
-    SKIPPED=$((SKIPPED + 1))
-  else
-    TODO+=("$run")
-  fi
+  if is_done "$algo" "$name" "$env" "$seed" "$cmd"; then SKIPPED=$((SKIPPED + 1)); else TODO+=("$run"); fi
 done
+
+# ---- on Slurm: one job array, a task per run to do
+write_array_script() {  # dir -> the sbatch script of the runs in dir/manifest, with SBATCH_OPTS as #SBATCH lines
+  local o
+  echo "#!/usr/bin/env bash"
+  echo "# benchmark.sh $(printf '%q ' "${ARGV[@]}")"
+  echo "# the ${#TODO[@]} runs of the sweep in $OUT not done then ($SKIPPED were), one array task each: task i runs line i"
+  echo "# of manifest (\"config|algo|env|seed|command\") as a local sweep runs it, logging to logs/<config>/<env>__<seed>.log."
+  echo "# To rerun the runs that failed or were cut off, run the same benchmark.sh command again."
+  for o in "${SBATCH_OPTS[@]}"; do echo "#SBATCH $o"; done
+  printf 'exec %q --slurm-task %q %q "${SLURM_ARRAY_TASK_ID:?submit this job array with sbatch}"\n' \
+    "$ROOT/benchmark.sh" "$OUT" "$1/manifest"
+}
+
+if ((SLURM)); then
+  if ((${#TODO[@]} == 0)); then
+    echo "benchmark.sh: nothing to submit: all $SKIPPED runs in $OUT are done"
+    echo "plot them: python plot_results.py $OUT"
+    exit 0
+  fi
+  lock_out
+  refuse_queued_runs
+  if ((!DRY_RUN)); then
+    command -v sbatch >/dev/null ||
+      die "sbatch is not on PATH: --slurm submits with Slurm's sbatch (with --dry-run it only writes the job array)"
+    # array indices stop below the cluster's MaxArraySize; sbatch's own refusal would not say what to do
+    max="$(scontrol show config 2>/dev/null | sed -n 's/^MaxArraySize *= *\([0-9][0-9]*\).*/\1/p')"
+    [[ -z "$max" ]] || ((${#TODO[@]} < max)) || die "${#TODO[@]} runs are more tasks than a job array takes here" \
+      "(MaxArraySize = $max): submit the sweep in parts into the same --out, e.g. one --envs at a time"
+  fi
+  mkdir -p "$OUT/slurm" 2>/dev/null || die "cannot create $OUT/slurm"
+  stamp="$OUT/slurm/$(date +%Y%m%d-%H%M%S)" n=1 dir=""
+  until mkdir "${dir:=$stamp}" 2>/dev/null; do  # one folder per submission: a queued array keeps its manifest
+    [[ -e "$dir" ]] || die "cannot create $dir"
+    n=$((n + 1)) dir="$stamp-$n"
+  done
+  for run in "${TODO[@]}"; do echo "$run"; done >"$dir/manifest"
+  SBATCH_OPTS=(--job-name="benchmark-${OUT##*/}" --array="1-${#TODO[@]}${WORKERS:+%$WORKERS}" --output="$dir/task-%a.out"
+               --chdir="$OUT" --cpus-per-task="${SB[cpus-per-task]:-1}")
+  for o in partition time mem gpus; do [[ -z "${SB[$o]:-}" ]] || SBATCH_OPTS+=("--$o=${SB[$o]}"); done
+  SBATCH_OPTS+=($SBATCH_ARGS)
+  write_array_script "$dir" >"$dir/array.sbatch"
+  if ((DRY_RUN)); then
+    echo "benchmark.sh: wrote a job array of ${#TODO[@]} runs ($SKIPPED already done) of $OUT: $dir/array.sbatch"
+    echo "submit it with: sbatch $dir/array.sbatch"
+    exit 0
+  fi
+  # the options on the command line too: there they win over the SBATCH_* variables of the user's environment,
+  # which would win over the script's #SBATCH lines
+  if ! job="$(sbatch --parsable "${SBATCH_OPTS[@]}" "$dir/array.sbatch")"; then
+    rm -rf "$dir"
+    die "sbatch did not submit the job array (its message is above)"
+  fi
+  job="${job%%;*}"  # --parsable prints "id" or "id;cluster"
+  echo "$job" >"$dir/job_id"
+  echo "benchmark.sh: submitted Slurm job array $job: ${#TODO[@]} runs ($SKIPPED already done) of $OUT"
+  echo "  script $dir/array.sbatch; task i runs line i of its manifest, Slurm's output in task-<i>.out beside it"
+  echo "  each run logs to $OUT/logs/<config>/<env>__<seed>.log; follow the array with: squeue -j $job"
+  echo "when it is done: python plot_results.py $OUT; to rerun what failed or was cut off, run the same command again"
+  exit 0
+fi
 
 if ((DRY_RUN)); then
   echo "# ${#TODO[@]} runs to do, $SKIPPED already done, in $OUT (each with OMP_NUM_THREADS=1, from that folder; logs in logs/<config>/<env>__<seed>.log)"
@@ -229,13 +400,8 @@ if ((DRY_RUN)); then
 fi
 
 # ---- running: at most $WORKERS at once; a failure does not stop the others
-# one sweep at a time per folder: two would delete each other's partial runs
-if command -v flock >/dev/null; then
-  exec 9>"$OUT/.benchmark.lock"
-  flock -n 9 || die "another benchmark.sh is running in $OUT"
-else
-  echo "benchmark.sh: warning: no flock here, so nothing stops a second sweep in $OUT at the same time" >&2
-fi
+lock_out
+refuse_queued_runs
 kill_tree() {  # the process first, so it cannot report its children's deaths, then its children
   local c kids; kids="$(pgrep -P "$1" 2>/dev/null)"
   kill -TERM "$1" 2>/dev/null
@@ -251,25 +417,6 @@ on_signal() {  # exit status: 128 + the signal's number
 trap 'on_signal 130' INT
 trap 'on_signal 143' TERM
 
-run_one() {  # index name env seed cmd
-  local i="$1" name="$2" env="$3" seed="$4" cmd="$5" base rc start=$SECONDS d
-  base="$(base_of "$name" "$env" "$seed")"
-  mkdir -p "$(dirname "$base")"
-  rm -f "$base.failed" "$base.done"
-  # an interrupted or failed earlier attempt leaves a partial run folder: remove it, one folder per run
-  while IFS= read -r d; do rm -rf "$d"; done < <(run_dirs_of "$name" "$env" "$seed")
-  echo "[$i/${#TODO[@]}] start $name $env seed $seed"
-  echo "# in $OUT with OMP_NUM_THREADS=1: $cmd" >"$base.log"
-  (cd "$OUT" && OMP_NUM_THREADS=1 exec bash -c "$cmd") >>"$base.log" 2>&1 </dev/null
-  rc=$?
-  if ((rc == 0)); then
-    printf '%s\n' "$cmd" >"$base.done.tmp" && mv "$base.done.tmp" "$base.done"
-    echo "[$i/${#TODO[@]}] done  $name $env seed $seed ($((SECONDS - start)) s)"
-  else
-    echo "$rc" >"$base.failed"
-    echo "[$i/${#TODO[@]}] FAILED $name $env seed $seed (exit $rc): $base.log"
-  fi
-}
 
 echo "benchmark.sh: ${#TODO[@]} runs to do ($SKIPPED already done) in $OUT, $WORKERS at a time"
 i=0
@@ -277,7 +424,7 @@ for run in "${TODO[@]}"; do
   IFS='|' read -r name algo env seed cmd <<<"$run"
   while (($(jobs -rp | wc -l) >= WORKERS)); do wait -n 2>/dev/null || sleep 0.2; done
   i=$((i + 1))
-  run_one "$i" "$name" "$env" "$seed" "$cmd" &
+  run_one "$i/${#TODO[@]}" 1 "" "$name" "$env" "$seed" "$cmd" &
 done
 wait
 

@@ -1,3 +1,4 @@
+import json
 import os
 import subprocess
 import sys
@@ -8,6 +9,8 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+BENCH = str(ROOT / "benchmark.sh")
+PY = sys.executable
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ["WANDB_MODE"] = "offline"
@@ -27,6 +30,58 @@ def read_scalars(run_dir) -> dict:
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()
     return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slurm: starts a one-node Slurm on localhost (installs Debian's slurm-wlm as root "
+                            "where it is missing); deselect with -m 'not slurm'")
+
+
+# ---- benchmark.sh, with the real interpreter or a stand-in
+def bench(*args, timeout=300, python=PY, env=None):
+    """benchmark.sh *args, with `python` as its interpreter unless env (the whole environment) is given."""
+    env = dict(os.environ, PYTHON=python) if env is None else env
+    return subprocess.run([BENCH, *args], capture_output=True, text=True, env=env, timeout=timeout)
+
+
+def commands(*args):
+    """The command lines `--dry-run` prints (comment lines dropped)."""
+    out = bench("--dry-run", *args)
+    assert out.returncode == 0, out.stderr
+    return [line for line in out.stdout.splitlines() if not line.startswith("#")]
+
+
+FAKE_PYTHON = """#!{python}
+# stands in for the interpreter: records how it was started, makes its run folder as the scripts do, sleeps,
+# exits with FAKE_EXIT
+import json, os, sys, time
+argv = sys.argv[1:]
+val = lambda flag: argv[argv.index(flag) + 1]
+record = lambda **kw: open(os.environ["FAKE_RECORD"], "a").write(json.dumps(dict(pid=os.getpid(), **kw)) + "\\n")
+start = time.time()
+record(event="start", argv=argv, omp=os.environ.get("OMP_NUM_THREADS"), cwd=os.getcwd(), time=start)
+os.makedirs(f"runs/{{val('--env-id').replace('/', '_')}}__{{val('--exp-name')}}__{{val('--seed')}}__{{int(start * 1e6)}}")
+time.sleep(float(os.environ.get("FAKE_SLEEP", "0.4")))
+record(event="end", time=time.time())
+sys.exit(int(os.environ.get("FAKE_EXIT", "0")))
+"""
+
+
+@pytest.fixture
+def fake_python(tmp_path):
+    """(path of a stand-in interpreter, its records file): sweeps in seconds, with no training."""
+    fake, records = tmp_path / "fake-python", tmp_path / "records.jsonl"
+    fake.write_text(FAKE_PYTHON.format(python=PY))
+    fake.chmod(0o755)
+    return fake, records
+
+
+def read_records(records):
+    return [json.loads(ln) for ln in records.read_text().splitlines()] if records.exists() else []
+
+
+def fake_env(fake, records, **extra):
+    return dict(os.environ, PYTHON=str(fake), FAKE_RECORD=str(records), **extra)
 
 
 @pytest.fixture

@@ -2,31 +2,16 @@
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import ROOT, read_scalars
+from conftest import BENCH, PY, ROOT, bench, commands, fake_env, read_records, read_scalars
 
-BENCH = str(ROOT / "benchmark.sh")
-PY = sys.executable
 TINY = ["--algos", "ppo trpo", "--envs", "InvertedPendulum-v5", "--seeds", "1-2", "--workers", "2", "--total-timesteps", "256"]
 TINY_FLAGS = ["--num-steps", "128", "--eval-every", "128", "--eval-episodes", "1"]  # passed to every run, after --
-
-
-def bench(*args, timeout=300, python=PY):
-    env = dict(os.environ, PYTHON=python)
-    return subprocess.run([BENCH, *args], capture_output=True, text=True, env=env, timeout=timeout)
-
-
-def commands(*args):
-    """The command lines `--dry-run` prints (comment lines dropped)."""
-    out = bench("--dry-run", *args)
-    assert out.returncode == 0, out.stderr
-    return [line for line in out.stdout.splitlines() if not line.startswith("#")]
 
 
 def line(script, exp, env, seed, steps, *flags):
@@ -215,38 +200,6 @@ def test_a_failed_run_is_reported_and_the_others_finish(tmp_path):
     assert "1 runs to do (1 already done)" in retry.stdout
 
 
-FAKE = """#!{python}
-# stands in for the interpreter: records how it was started, makes its run folder as the scripts do, sleeps
-import json, os, sys, time
-argv = sys.argv[1:]
-val = lambda flag: argv[argv.index(flag) + 1]
-record = lambda **kw: open(os.environ["FAKE_RECORD"], "a").write(json.dumps(dict(pid=os.getpid(), **kw)) + "\\n")
-start = time.time()
-record(event="start", argv=argv, omp=os.environ.get("OMP_NUM_THREADS"), cwd=os.getcwd(), time=start)
-os.makedirs(f"runs/{{val('--env-id').replace('/', '_')}}__{{val('--exp-name')}}__{{val('--seed')}}__{{int(start * 1e6)}}")
-time.sleep(float(os.environ.get("FAKE_SLEEP", "0.4")))
-record(event="end", time=time.time())
-"""
-
-
-@pytest.fixture
-def fake_python(tmp_path):
-    """(path of a stand-in interpreter, its records file): sweeps in seconds, with no training."""
-    fake, records = tmp_path / "fake-python", tmp_path / "records.jsonl"
-    fake.write_text(FAKE.format(python=PY))
-    fake.chmod(0o755)
-    return fake, records
-
-
-def read_records(records):
-    import json
-    return [json.loads(ln) for ln in records.read_text().splitlines()] if records.exists() else []
-
-
-def fake_env(fake, records, **extra):
-    return dict(os.environ, PYTHON=str(fake), FAKE_RECORD=str(records), **extra)
-
-
 def test_runs_in_parallel_up_to_the_worker_limit_with_one_thread_and_flags_intact(tmp_path, fake_python):
     fake, records = fake_python
     out = tmp_path / "sweep"
@@ -285,7 +238,9 @@ def test_ctrl_c_stops_every_run_of_the_sweep(tmp_path, fake_python):
     fake, records = fake_python
     proc = subprocess.Popen([BENCH, "--algos", "ppo", "--envs", "Hopper-v5", "--seeds", "1-4", "--workers", "2",
                              "--out", str(tmp_path / "sweep")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=fake_env(fake, records, FAKE_SLEEP="60"), start_new_session=True)
+                            text=True, env=fake_env(fake, records, FAKE_SLEEP="60"), start_new_session=True,
+                            # bash cannot trap a signal ignored when it starts, as it is where pytest runs in the background
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 60
     while len(read_records(records)) < 2:
         assert time.monotonic() < deadline and proc.poll() is None, "the runs never started"

@@ -1,0 +1,503 @@
+"""benchmark.sh --slurm: the job array it writes and submits, its tasks run as local runs are, resubmissions, the
+queue check, bad input (with stand-ins for sbatch, squeue and scontrol); then a real one-node Slurm running a tiny
+sweep."""
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import BENCH, PY, ROOT, bench, commands, fake_env, read_records, read_scalars
+
+ENV = "InvertedPendulum-v5"
+
+
+def sweep_of(algos):
+    return ["--algos", algos, "--envs", ENV, "--seeds", "1-2", "--total-timesteps", "300"]
+
+
+FOUR = sweep_of("ppo sac")
+
+
+def without_slurm_settings(env: dict) -> dict:
+    """env less Slurm's variables, such as a job's SLURM_ARRAY_TASK_ID or a user's SBATCH_PARTITION."""
+    return {k: v for k, v in env.items() if not k.startswith(("SLURM_", "SBATCH_", "SLURMD_"))}
+
+
+def fake_tool(bin_dir: Path, name: str, body: str) -> None:
+    (bin_dir / name).write_text("#!/bin/sh\n" + body)
+    (bin_dir / name).chmod(0o755)
+
+
+@pytest.fixture
+def slurm_stand_ins(tmp_path):
+    """(environment, sbatch's records file) for benchmark.sh with stand-ins first on PATH, in the folder the
+    environment's FAKE_BIN names: sbatch (records its arguments and a copy of the script, warns, prints a job id;
+    or fails with FAKE_SBATCH_FAIL), squeue (prints FAKE_SQUEUE) and scontrol (prints FAKE_SCONTROL)."""
+    bin_dir, calls = tmp_path / "bin", tmp_path / "sbatch-calls"
+    bin_dir.mkdir()
+    fake_tool(bin_dir, "sbatch", f"""
+if [ -n "$FAKE_SBATCH_FAIL" ]; then echo "sbatch: error: $FAKE_SBATCH_FAIL" >&2; exit 1; fi
+echo "$@" >> {calls}; for a in "$@"; do last="$a"; done; cp "$last" {calls}.script
+echo "sbatch: warning: a warning" >&2; echo "4242;cluster"
+""")
+    fake_tool(bin_dir, "squeue", 'printf "%b" "$FAKE_SQUEUE"\n')
+    fake_tool(bin_dir, "scontrol", 'printf "%b" "$FAKE_SCONTROL"\n')
+    env = dict(without_slurm_settings(os.environ), PATH=f"{bin_dir}:{os.environ['PATH']}", PYTHON=PY,
+               FAKE_BIN=str(bin_dir))
+    return env, calls
+
+
+def submission(out: Path, job=None) -> Path:
+    """The submission folder under out/slurm: the only one, or the one of Slurm job `job`."""
+    folders = [f for f in (out / "slurm").iterdir()
+               if job is None or (f / "job_id").is_file() and (f / "job_id").read_text() == f"{job}\n"]
+    (folder,) = folders
+    return folder
+
+
+def manifest_commands(folder: Path):
+    return [ln.split("|", 4)[4] for ln in (folder / "manifest").read_text().splitlines()]
+
+
+def sbatch_lines(folder: Path):
+    return [ln for ln in (folder / "array.sbatch").read_text().splitlines() if ln.startswith("#SBATCH")]
+
+
+def test_dry_run_writes_the_array_script_and_its_manifest_and_submits_nothing(tmp_path, slurm_stand_ins):
+    env, calls = slurm_stand_ins
+    out = tmp_path / "sweep"
+    res = bench(*FOUR, "--out", str(out), "--slurm", "--dry-run", "--partition", "cpu,long", "--cpus-per-task", "2",
+                "--time", "1-12:00:00", "--mem", "4G", "--gpus", "a100:1", "--workers", "3",
+                "--sbatch-args", "--account=rrg-me --qos=normal", "--", "--eval-episodes", "1", env=env)
+    assert res.returncode == 0, res.stderr
+    folder = submission(out)
+    assert re.fullmatch(r"\d{8}-\d{6}", folder.name)
+    assert res.stdout.splitlines() == [
+        f"benchmark.sh: wrote a job array of 4 runs (0 already done) of {out}: {folder}/array.sbatch",
+        f"submit it with: sbatch {folder}/array.sbatch"]
+    assert not calls.exists()  # nothing submitted
+    assert sbatch_lines(folder) == [
+        "#SBATCH --job-name=benchmark-sweep", "#SBATCH --array=1-4%3", f"#SBATCH --output={folder}/task-%a.out",
+        f"#SBATCH --chdir={out}", "#SBATCH --cpus-per-task=2", "#SBATCH --partition=cpu,long",
+        "#SBATCH --time=1-12:00:00", "#SBATCH --mem=4G", "#SBATCH --gpus=a100:1", "#SBATCH --account=rrg-me",
+        "#SBATCH --qos=normal"]
+    script = (folder / "array.sbatch").read_text()
+    assert script.splitlines()[-1] == (f'exec {BENCH} --slurm-task {out} {folder}/manifest '
+                                       '"${SLURM_ARRAY_TASK_ID:?submit this job array with sbatch}"')
+    assert "# benchmark.sh --algos ppo\\ sac --envs InvertedPendulum-v5" in script  # the command that wrote it
+    # line i of the manifest is run i of the sweep, the very command a local sweep runs
+    lines = (folder / "manifest").read_text().splitlines()
+    assert [ln.split("|")[:4] for ln in lines] == [[a, a, ENV, s] for a in ("ppo", "sac") for s in ("1", "2")]
+    assert manifest_commands(folder) == commands(*FOUR, "--out", str(tmp_path / "x"), "--", "--eval-episodes", "1")
+
+
+def test_submits_the_array_with_sbatch_and_prints_the_job_id(tmp_path, slurm_stand_ins):
+    env, calls = slurm_stand_ins
+    out = tmp_path / "sweep"
+    res = bench(*FOUR, "--out", str(out), "--slurm", env=env)
+    assert res.returncode == 0, res.stderr
+    folder = submission(out)
+    # the script's options on the command line too, where they win over a user's SBATCH_* variables
+    assert calls.read_text().split() == ["--parsable", *(ln.split()[1] for ln in sbatch_lines(folder)),
+                                         f"{folder}/array.sbatch"]
+    assert Path(f"{calls}.script").read_text() == (folder / "array.sbatch").read_text()
+    assert res.stdout.splitlines()[0] == f"benchmark.sh: submitted Slurm job array 4242: 4 runs (0 already done) of {out}"
+    assert f"plot_results.py {out}" in res.stdout
+    assert res.stderr == "sbatch: warning: a warning\n"  # sbatch's messages are shown
+    assert (folder / "job_id").read_text() == "4242\n"
+    assert sorted(p.name for p in folder.iterdir()) == ["array.sbatch", "job_id", "manifest"]
+    # no --workers: no limit on the tasks at once; one CPU per task by default
+    assert sbatch_lines(folder)[1:5] == ["#SBATCH --array=1-4", f"#SBATCH --output={folder}/task-%a.out",
+                                         f"#SBATCH --chdir={out}", "#SBATCH --cpus-per-task=1"]
+
+
+def array_task(folder: Path, index, fake, records, **extra):
+    """Runs the array script as Slurm starts task `index` of job 77 on node7 with 3 CPUs."""
+    env = dict(without_slurm_settings(fake_env(fake, records)), SLURM_ARRAY_JOB_ID="77", SLURM_CPUS_PER_TASK="3",
+               SLURMD_NODENAME="node7", **extra)
+    if index is not None:
+        env["SLURM_ARRAY_TASK_ID"] = str(index)
+    return subprocess.run(["bash", str(folder / "array.sbatch")], capture_output=True, text=True, env=env,
+                          cwd="/", timeout=60)
+
+
+def test_an_array_task_runs_its_manifest_line_as_a_local_sweep_runs_it(tmp_path, fake_python):
+    fake, records = fake_python
+    out = tmp_path / "sweep"
+    assert bench(*FOUR, "--out", str(out), "--slurm", "--dry-run", "--cpus-per-task", "3",
+                 env=fake_env(fake, records)).returncode == 0
+    folder = submission(out)
+    cmd = manifest_commands(folder)[2]  # sac, seed 1
+    res = array_task(folder, 3, fake, records)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.splitlines()[0] == f"[3/4] start sac {ENV} seed 1"  # Slurm's output: task-3.out
+    [start] = [r for r in read_records(records) if r["event"] == "start"]
+    assert start["omp"] == "3" and start["cwd"] == str(out)  # threads from the task's CPUs, started in the sweep
+    assert " ".join([str(fake), *start["argv"]]) == cmd
+    logs = out / "logs" / "sac"
+    assert (logs / f"{ENV}__1.done").read_text() == cmd + "\n"
+    assert (logs / f"{ENV}__1.log").read_text().splitlines()[0] == \
+        f"# in {out} on node7, Slurm job 77_3 with OMP_NUM_THREADS=3: {cmd}"
+    [run] = (out / "runs").iterdir()
+    assert run.name.startswith(f"{ENV}__sac__1__")
+    # the same task again (requeued, or the script submitted again by hand) leaves the finished run alone
+    res = array_task(folder, 3, fake, records)
+    assert res.returncode == 0 and res.stdout == f"[3] sac {ENV} seed 1 is already done\n"
+    assert len(read_records(records)) == 2 and list((out / "runs").iterdir()) == [run]
+    # a failing run: Slurm sees its exit status, the sweep its .failed marker
+    res = array_task(folder, 4, fake, records, FAKE_EXIT="5")
+    assert res.returncode == 5 and (logs / f"{ENV}__2.failed").read_text() == "5\n"
+    assert not (logs / f"{ENV}__2.done").exists()
+    # the script outside Slurm
+    res = array_task(folder, None, fake, records)
+    assert res.returncode != 0 and "submit this job array with sbatch" in res.stderr
+
+
+def test_a_resubmission_holds_only_the_runs_not_done(tmp_path, fake_python, slurm_stand_ins):
+    fake, records = fake_python
+    env, calls = slurm_stand_ins
+    env = dict(env, PYTHON=str(fake), FAKE_RECORD=str(records))  # stand-ins for sbatch and for python
+    out = tmp_path / "sweep"
+    assert bench(*FOUR, "--out", str(out), "--slurm", env=env).returncode == 0
+    first = submission(out)
+    all_runs = (first / "manifest").read_text().splitlines()
+    assert array_task(first, 1, fake, records).returncode == 0
+    assert array_task(first, 4, fake, records, FAKE_EXIT="1").returncode == 1  # failed
+    # task 2 was cut off by its time limit (no marker), task 3 never ran
+    res = bench(*FOUR, "--out", str(out), "--slurm", env=env)
+    assert res.returncode == 0, res.stderr
+    assert "3 runs (1 already done)" in res.stdout
+    [second] = [f for f in (out / "slurm").iterdir() if f != first]
+    assert (second / "manifest").read_text().splitlines() == all_runs[1:]
+    assert "#SBATCH --array=1-3" in sbatch_lines(second)
+    for i in (1, 2, 3):
+        assert array_task(second, i, fake, records).returncode == 0
+    res = bench(*FOUR, "--out", str(out), "--slurm", env=env)
+    assert res.returncode == 0 and res.stdout.startswith(f"benchmark.sh: nothing to submit: all 4 runs in {out} are done")
+    assert len(list((out / "slurm").iterdir())) == 2 and len(calls.read_text().splitlines()) == 2
+    # and the local sweep agrees: nothing to do
+    assert "0 runs to do (4 already done)" in bench(*FOUR, "--out", str(out), env=env).stdout
+
+
+def test_runs_still_queued_in_an_array_of_the_folder_are_not_started_again(tmp_path, slurm_stand_ins):
+    env, calls = slurm_stand_ins
+    out, link = tmp_path / "sweep", tmp_path / "link"
+    link.symlink_to(out)
+    assert bench(*sweep_of("sac"), "--out", str(out), "--slurm", "--dry-run", env=env).returncode == 0
+    queued = f"{link}/slurm/{submission(out).name}/array.sbatch"
+    # squeue lists the sac array (submitted through a symlink to the folder) and another folder's array
+    env["FAKE_SQUEUE"] = f"17|/elsewhere/slurm/x/array.sbatch\\n4242|{queued}\\n"
+    message = (f"error: sac {ENV} seed 1 is still in the queue, in Slurm job 4242 ({queued}): "
+               "wait for it (squeue -j 4242) or cancel it (scancel 4242)\n")
+    for extra in (["--slurm"], ["--slurm", "--dry-run"], []):  # a resubmission, and a local sweep, of those runs
+        res = bench(*FOUR, "--out", str(out), *extra, env=env)
+        assert res.returncode == 2 and res.stderr == message
+    assert not calls.exists() and not (out / "logs").exists() and len(list((out / "slurm").iterdir())) == 1
+    # the folder's runs that no queued array holds go ahead: ppo's, while sac's are queued
+    res = bench(*sweep_of("ppo"), "--out", str(out), "--slurm", env=env)
+    assert res.returncode == 0 and "submitted Slurm job array 4242: 2 runs (0 already done)" in res.stdout
+    # a squeue that fails warns and stops nothing
+    fake_tool(Path(env["FAKE_BIN"]), "squeue", "echo 'squeue: error: Unable to contact slurm controller' >&2; exit 1\n")
+    res = bench(*FOUR, "--out", str(out), "--slurm", "--dry-run", env=env)
+    assert res.returncode == 0 and res.stderr == (f"benchmark.sh: warning: squeue failed, so runs of {out} still queued "
+                                                  "in Slurm cannot be left out\n")
+
+
+def test_a_sweep_larger_than_the_clusters_arrays_is_refused(tmp_path, slurm_stand_ins):
+    env, calls = slurm_stand_ins
+    env["FAKE_SCONTROL"] = "MaxArraySize            = 4\\nMaxJobCount             = 10000\\n"
+    res = bench(*FOUR, "--out", str(tmp_path), "--slurm", env=env)
+    assert res.returncode == 2 and res.stderr == ("error: 4 runs are more tasks than a job array takes here "
+                                                  "(MaxArraySize = 4): submit the sweep in parts into the same --out, "
+                                                  "e.g. one --envs at a time\n")
+    assert not calls.exists() and not (tmp_path / "slurm").exists()
+    env["FAKE_SCONTROL"] = "MaxArraySize            = 5\\n"  # indices 1-4 are below 5
+    assert bench(*FOUR, "--out", str(tmp_path), "--slurm", env=env).returncode == 0
+
+
+def test_a_file_system_without_locks_only_warns(tmp_path, slurm_stand_ins):
+    env, _ = slurm_stand_ins
+    fake_tool(Path(env["FAKE_BIN"]), "flock", "echo 'flock: 9: Function not implemented' >&2; exit 1\n")
+    res = bench(*FOUR, "--out", str(tmp_path), "--slurm", env=env)
+    assert res.returncode == 0 and "submitted Slurm job array 4242" in res.stdout
+    assert res.stderr.splitlines()[0] == (f"benchmark.sh: warning: flock does not work in {tmp_path} (a file system "
+                                          "without locks?), so nothing stops a second sweep there at the same time")
+
+
+def test_sbatch_refusing_the_array_shows_its_message_and_leaves_no_submission(tmp_path, slurm_stand_ins):
+    env, _ = slurm_stand_ins
+    out = tmp_path / "sweep"
+    res = bench(*FOUR, "--out", str(out), "--slurm", "--partition", "gpu",
+                env=dict(env, FAKE_SBATCH_FAIL="invalid partition specified: gpu"))
+    assert res.returncode == 2
+    assert res.stderr == ("sbatch: error: invalid partition specified: gpu\n"
+                          "error: sbatch did not submit the job array (its message is above)\n")
+    assert list((out / "slurm").iterdir()) == []
+
+
+def test_without_sbatch_only_a_dry_run_works(tmp_path):
+    """A PATH with every tool of this machine but Slurm's."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for d in os.environ["PATH"].split(os.pathsep):
+        for f in Path(d).glob("*") if Path(d).is_dir() else []:
+            if f.name not in ("sbatch", "squeue", "scontrol") and not (bin_dir / f.name).exists():
+                (bin_dir / f.name).symlink_to(f)
+    env = dict(os.environ, PATH=str(bin_dir), PYTHON=PY)
+    res = bench(*FOUR, "--out", str(tmp_path / "sweep"), "--slurm", env=env)
+    assert res.returncode == 2 and res.stderr == ("error: sbatch is not on PATH: --slurm submits with Slurm's sbatch "
+                                                  "(with --dry-run it only writes the job array)\n")
+    assert bench(*FOUR, "--out", str(tmp_path / "sweep"), "--slurm", "--dry-run", env=env).returncode == 0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--partition", "cpu"], "error: --partition is an option of the Slurm jobs: it needs --slurm"),
+    (["--sbatch-args", "--account=x"], "error: --sbatch-args needs --slurm"),
+    (["--slurm", "--time", "2 days"], "error: --time takes MM, HH:MM:SS or D-HH:MM:SS, not '2 days'"),
+    (["--slurm", "--time", "12:00:00:00"], "error: --time takes MM, HH:MM:SS or D-HH:MM:SS"),
+    (["--slurm", "--mem", "4GB"], "error: --mem takes megabytes, or a number with K, M, G or T (0: all of a node's), "
+                                  "not '4GB'"),
+    (["--slurm", "--cpus-per-task", "0"], "error: --cpus-per-task takes a positive integer, not '0'"),
+    (["--slurm", "--gpus", "a100"], "error: --gpus takes a count, or TYPE:COUNT, not 'a100'"),
+    (["--slurm", "--partition", "a b"], "error: --partition takes a partition name"),
+    (["--slurm", "--workers", "0"], "error: --workers must be a positive integer"),
+    (["--slurm", "--sbatch-args", "--array=1-3"], "error: --sbatch-args cannot set --array (--array): --slurm sets"),
+    (["--slurm", "--sbatch-args", "--arr=1-3"], "error: --sbatch-args cannot set --arr (--array): --slurm sets"),
+    (["--slurm", "--sbatch-args", "--chdir=/"], "error: --sbatch-args cannot set --chdir (--chdir): --slurm sets"),
+    (["--slurm", "--sbatch-args", "-o x.out"], "error: --sbatch-args cannot set -o: --slurm sets the array, its output"),
+    (["--slurm", "--sbatch-args", "--account rrg"], "error: --sbatch-args takes sbatch options of one word each"),
+    (["--slurm", "--sbatch-args", "--comment=a#b"], "error: --sbatch-args cannot hold % # \\ ' or \" (sbatch reads"),
+])
+def test_bad_slurm_input_gives_one_error_line(tmp_path, args, message):
+    res = bench("--dry-run", "--algos", "ppo", "--out", str(tmp_path / "sweep"), *args)
+    assert res.returncode == 2
+    assert res.stderr.count("\n") == 1 and res.stderr.startswith(message), res.stderr
+    assert not (tmp_path / "sweep").exists()
+
+
+@pytest.mark.parametrize("name", ["my sweep", "sweep#1", "100%", "it's"])
+def test_an_out_path_sbatch_would_misread_is_refused(tmp_path, name):
+    res = bench("--dry-run", "--algos", "ppo", "--slurm", "--out", str(tmp_path / name))
+    assert res.returncode == 2 and res.stderr == ("error: --slurm needs an --out path without spaces, % # \\ ' or \" "
+                                                  f"(sbatch reads them in its own way), not '{tmp_path / name}'\n")
+
+
+@pytest.mark.parametrize("args, message", [
+    ([], "error: --slurm-task takes OUT MANIFEST INDEX"),
+    (["out", "manifest", "0"], "error: --slurm-task takes OUT MANIFEST INDEX"),
+    (["out", "/nonexistent/manifest", "3"], "error: no line 3 in the manifest '/nonexistent/manifest'"),
+])
+def test_a_bad_array_task_is_one_error_line(args, message):
+    res = bench("--slurm-task", *args)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and res.stderr.startswith(message), res.stderr
+
+
+# ---- a real Slurm: Debian's slurm-wlm, one node on localhost
+
+SLURM_TOOLS = ["munged", "slurmctld", "slurmd", "sbatch", "squeue", "sinfo", "scontrol", "scancel"]
+SLURM_PACKAGES = ["slurmctld", "slurmd", "slurm-client", "munge"]  # as .ci/run installs them
+SEARCH = os.pathsep.join([os.environ["PATH"], "/usr/sbin", "/sbin"])
+
+
+def slurm_tool(name):
+    return shutil.which(name, path=SEARCH)
+
+
+def install_slurm_or_skip():
+    missing = [t for t in SLURM_TOOLS if not slurm_tool(t)]
+    if not missing:
+        return
+    if os.geteuid() != 0 or not shutil.which("apt-get"):
+        pytest.skip(f"Slurm is not installed (no {', '.join(missing)}) and installing it needs root and apt-get: "
+                    f"apt-get install {' '.join(SLURM_PACKAGES)}")
+    apt = ["apt-get", "install", "-y", "--no-install-recommends", *SLURM_PACKAGES]
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+    if subprocess.run(apt, capture_output=True, env=env, timeout=900).returncode != 0:
+        subprocess.run(["apt-get", "update"], capture_output=True, env=env, timeout=900)
+        res = subprocess.run(apt, capture_output=True, text=True, env=env, timeout=900)
+        if res.returncode != 0:
+            pytest.skip(f"Slurm cannot be installed here: {' '.join(apt)} failed: {res.stderr.strip()[-300:]}")
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+SLURM_CONF = """ClusterName=benchmark-test
+SlurmctldHost=localhost
+SlurmctldPort={ctld_port}
+SlurmdPort={slurmd_port}
+SlurmUser=root
+AuthType=auth/munge
+AuthInfo=socket={d}/munge/munge.sock
+StateSaveLocation={d}/state
+SlurmdSpoolDir={d}/spool
+SlurmctldPidFile={d}/slurmctld.pid
+SlurmdPidFile={d}/slurmd.pid
+SlurmctldLogFile={d}/slurmctld.log
+SlurmdLogFile={d}/slurmd.log
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+JobAcctGatherType=jobacct_gather/none
+AccountingStorageType=accounting_storage/none
+SelectType=select/cons_tres
+SelectTypeParameters=CR_CPU
+MpiDefault=none
+ReturnToService=2
+MinJobAge=600
+NodeName=localhost NodeAddr=127.0.0.1 CPUs={cpus} RealMemory=1000 State=UNKNOWN
+PartitionName=test Nodes=localhost Default=YES MaxTime=INFINITE State=UP
+"""
+
+
+def stop(pid_files):
+    """TERM, then KILL after 15 s, each daemon of these pid files."""
+    pids = [int(p.read_text()) for p in pid_files if p.exists()]
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+    deadline = time.monotonic() + 15
+    for pid in pids:
+        while time.monotonic() < deadline and Path(f"/proc/{pid}").exists():
+            time.sleep(0.2)
+        if Path(f"/proc/{pid}").exists():
+            os.kill(pid, signal.SIGKILL)
+
+
+@pytest.fixture(scope="module")
+def slurm():
+    """The environment in which Slurm's commands talk to a one-node cluster on localhost: munged, slurmctld and
+    slurmd started here on free ports, with their own config and state in a fresh folder, and stopped afterwards.
+    Installs Debian's packages first where they are missing and this is root."""
+    install_slurm_or_skip()
+    if os.geteuid() != 0:
+        pytest.skip("starting a test Slurm (slurmd) needs root")
+    # munged wants its socket's folder open to all, which pytest's temporary folders are not
+    d = Path(tempfile.mkdtemp(prefix="benchmark-slurm-"))
+    d.chmod(0o755)
+    for sub, mode in (("munge", 0o755), ("munge-key", 0o700), ("state", 0o755), ("spool", 0o755)):
+        (d / sub).mkdir(mode=mode)
+    key = d / "munge-key" / "munge.key"
+    key.write_bytes(os.urandom(1024))
+    key.chmod(0o600)
+    # the CPUs slurmd finds on this machine: more in slurm.conf would drain the node
+    found = subprocess.run([slurm_tool("slurmd"), "-C"], capture_output=True, text=True).stdout
+    cpus = int(re.search(r"\bCPUs=(\d+)", found).group(1))
+    conf = d / "slurm.conf"
+    conf.write_text(SLURM_CONF.format(d=d, ctld_port=free_port(), slurmd_port=free_port(), cpus=cpus))
+    env = dict(without_slurm_settings(os.environ), SLURM_CONF=str(conf), PYTHON=PY)
+    pid_files = [d / "slurmd.pid", d / "slurmctld.pid", d / "munge" / "munged.pid"]
+    logs = [d / "munge" / "munged.log", d / "slurmctld.log", d / "slurmd.log"]
+
+    def tails():
+        return "\n".join(f"--- {log}:\n" + "\n".join(log.read_text().splitlines()[-15:]) for log in logs if log.exists())
+
+    try:
+        for cmd in ([slurm_tool("munged"), f"--socket={d}/munge/munge.sock", f"--key-file={key}",
+                     f"--pid-file={pid_files[2]}", f"--log-file={logs[0]}", f"--seed-file={d}/munge/seed"],
+                    [slurm_tool("slurmctld")], [slurm_tool("slurmd"), "-N", "localhost"]):
+            res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60)
+            assert res.returncode == 0, f"{cmd[0]} did not start: {res.stderr}\n{tails()}"
+        deadline = time.monotonic() + 60
+        while subprocess.run(["sinfo", "-h", "-N", "-o", "%t"], capture_output=True, text=True,
+                             env=env).stdout.strip() != "idle":
+            assert time.monotonic() < deadline, f"the test node never became idle\n{tails()}"
+            time.sleep(0.5)
+        yield env
+    finally:
+        stop(pid_files)
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def in_queue(job, env) -> bool:
+    return bool(subprocess.run(["squeue", "-h", "-j", job, "-o", "%i"], capture_output=True, text=True,
+                               env=env).stdout.strip())
+
+
+def wait_for_array(job, env, timeout=300):
+    """Polls squeue until array job `job` has left the queue (bounded by timeout), then returns {task: (state,
+    exit code)} from scontrol, which keeps finished jobs for MinJobAge (600 s here; there is no accounting for sacct)."""
+    deadline = time.monotonic() + timeout
+    while in_queue(job, env):
+        if time.monotonic() > deadline:
+            subprocess.run(["scancel", job], env=env)
+            pytest.fail(f"Slurm job {job} did not finish within {timeout} s")
+        time.sleep(1)
+    shown = subprocess.run(["scontrol", "-o", "show", "job", job], capture_output=True, text=True, env=env).stdout
+    fields = [dict(f.split("=", 1) for f in ln.split() if "=" in f) for ln in shown.splitlines()]
+    return {int(f["ArrayTaskId"]): (f["JobState"], f["ExitCode"]) for f in fields}
+
+
+def submit(env, *args):
+    res = bench(*args, env=env, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return re.match(r"benchmark.sh: submitted Slurm job array (\d+): ", res.stdout).group(1), res.stdout
+
+
+@pytest.mark.slurm
+def test_a_sweep_runs_as_a_job_array_on_a_real_slurm(slurm, tmp_path):
+    out = tmp_path / "sweep"
+    options = ["--algos", "ppo_plus", "--seeds", "1-2", "--total-timesteps", "400", "--out", str(out), "--slurm",
+               "--time", "00:10:00"]
+    flags = ["--", "--num-steps", "200", "--minibatch-size", "100", "--buffer-size", "400", "--eval-every", "200",
+             "--eval-episodes", "1"]
+    sweep = [*options, *flags]
+    # an array held in the queue: the real squeue shows it, so its runs cannot be submitted again
+    held, _ = submit(slurm, "--envs", ENV, *options, "--sbatch-args", "--hold", *flags)
+    again = bench("--envs", ENV, *sweep, env=slurm)
+    assert again.returncode == 2 and f"is still in the queue, in Slurm job {held} " in again.stderr, again.stderr
+    subprocess.run(["scancel", held], env=slurm, check=True)
+    deadline = time.monotonic() + 60
+    while in_queue(held, slurm):
+        assert time.monotonic() < deadline, f"scancel {held} did not take it out of the queue"
+        time.sleep(0.5)
+    assert not (out / "logs").exists()  # no task of it ran
+
+    job, printed = submit(slurm, "--envs", ENV, *sweep)
+    assert wait_for_array(job, slurm) == {1: ("COMPLETED", "0:0"), 2: ("COMPLETED", "0:0")}, printed
+    folder = submission(out, job)
+    for task, seed in ((1, 1), (2, 2)):
+        [run] = (out / "runs").glob(f"{ENV}__ppo_plus__{seed}__*")
+        scalars = read_scalars(run)
+        assert [step for step, _ in scalars["eval/episodic_return"]] == [200, 400]
+        assert {"charts/SPS", "losses/policy_loss"} <= set(scalars)
+        base = out / "logs" / "ppo_plus" / f"{ENV}__{seed}"
+        cmd = manifest_commands(folder)[task - 1]
+        assert base.with_suffix(".done").read_text() == cmd + "\n"
+        log = base.with_suffix(".log").read_text().splitlines()
+        # the node as Slurm names it (slurm.conf's NodeName), which is not this machine's hostname
+        assert log[0] == f"# in {out} on localhost, Slurm job {job}_{task} with OMP_NUM_THREADS=1: {cmd}"
+        assert [ln.split()[0] for ln in log if "eval/episodic_return=" in ln] == ["global_step=200", "global_step=400"]
+        assert (folder / f"task-{task}.out").read_text().splitlines()[-1].startswith(
+            f"[{task}/2] done  ppo_plus {ENV} seed {seed}")
+    # plot_results.py reads the cluster's sweep as a local one: the table holds the two final returns
+    plotted = subprocess.run([PY, str(ROOT / "plot_results.py"), str(out), "--bin-size", "200", "--resamples", "200"],
+                             capture_output=True, text=True, timeout=300)
+    assert plotted.returncode == 0, plotted.stderr
+    finals = [read_scalars(d)["eval/episodic_return"][-1][1] for d in sorted((out / "runs").iterdir())]
+    assert f"| ppo_plus | {np.mean(finals):.1f} ± {np.std(finals, ddof=1) / np.sqrt(2):.1f} (2) |" in \
+        (out / "sweep.md").read_text()
+    finished = sorted(p.name for p in (out / "runs").iterdir())
+    # the same sweep with one more env: only its two runs go to Slurm, and they fail there (no such env)
+    job2, printed = submit(slurm, "--envs", f"{ENV} NoSuchEnv-v5", *sweep)
+    assert "2 runs (2 already done)" in printed
+    assert wait_for_array(job2, slurm) == {1: ("FAILED", "1:0"), 2: ("FAILED", "1:0")}
+    assert [ln.split("|")[2:4] for ln in (submission(out, job2) / "manifest").read_text().splitlines()] == [
+        ["NoSuchEnv-v5", "1"], ["NoSuchEnv-v5", "2"]]
+    for seed in (1, 2):
+        base = out / "logs" / "ppo_plus" / f"NoSuchEnv-v5__{seed}"
+        assert base.with_suffix(".failed").read_text() == "1\n"
+        assert base.with_suffix(".log").read_text().splitlines()[-1].startswith("error: ")
+    assert sorted(p.name for p in (out / "runs").iterdir()) == finished  # the finished runs were not touched
