@@ -4,6 +4,9 @@
 # (Figures 1, 4-9); `plot_results.py <out-dir>` draws their curves and tables. Usage: --help.
 set -uo pipefail
 set -f  # the env, seed and flag lists are split on spaces, never glob-expanded
+# 4.4: empty arrays under set -u (older bash, such as CentOS 7's 4.2, calls them unbound)
+((BASH_VERSINFO[0] * 100 + BASH_VERSINFO[1] >= 404)) ||
+  { echo "error: benchmark.sh needs bash 4.4 or newer; this is bash $BASH_VERSION" >&2; exit 2; }
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 
@@ -129,9 +132,16 @@ run_dirs_of() (  # config env seed -> the run folders that run has written; fail
   return $found
 )
 run_one() {  # label threads where name env seed cmd -> the run's exit status
-  local label="$1" threads="$2" where="$3" name="$4" env="$5" seed="$6" cmd="$7" base rc start=$SECONDS d
+  local label="$1" threads="$2" where="$3" name="$4" env="$5" seed="$6" cmd="$7" base rc start=$SECONDS d lock
   base="$(base_of "$name" "$env" "$seed")"
   mkdir -p "$(dirname "$base")"
+  # the log, locked while the run lives: a second copy of the run (the same array submitted twice, a local
+  # sweep beside an array) must not delete the first one's folder
+  exec {lock}>>"$base.log"
+  if command -v flock >/dev/null; then
+    flock -n -E 75 "$lock" 2>/dev/null
+    (($? != 75)) || { echo "[$label] $name $env seed $seed is running elsewhere: left alone"; return 75; }
+  fi
   rm -f "$base.failed" "$base.done"
   # an interrupted or failed earlier attempt leaves a partial run folder: remove it, one folder per run
   while IFS= read -r d; do rm -rf "$d"; done < <(run_dirs_of "$name" "$env" "$seed")
@@ -187,12 +197,19 @@ lock_out() {  # one benchmark.sh at a time per sweep folder: two would delete ea
 refuse_queued_runs() {  # a run of the sweep still queued or running in an array of this folder must not start again
   [[ -d "$OUT/slurm" ]] && command -v squeue >/dev/null || return 0
   local listed job script here name env seed run
-  local -A queued=()
+  local -A queued=() seen=()
   here="$(cd "$OUT" && pwd -P)/slurm/"  # squeue names the script by the path it was submitted with
-  listed="$(squeue -h -u "$(id -un 2>/dev/null || echo "${USER:-}")" -o '%F|%o' 2>/dev/null)" ||
-    { warn "squeue failed, so runs of $OUT still queued in Slurm cannot be left out"; return 0; }
+  # every queued or running job of the user's, whatever SQUEUE_* variables would filter out
+  if ! listed="$(unset "${!SQUEUE_@}"; squeue -a -h -t PD,R,CG,CF,S -u "$(id -un 2>/dev/null || echo "${USER:-}")" \
+      -o '%F|%o' 2>&1)"; then
+    warn "squeue failed (${listed%%$'\n'*}), so runs of $OUT still queued in Slurm cannot be left out"
+    return 0
+  fi
   while IFS='|' read -r job script; do
-    [[ -n "$script" && "$(cd "$(dirname "$script")" 2>/dev/null && pwd -P)/" == "$here"* ]] || continue
+    [[ "$job" =~ ^[0-9]+$ && "$script" == /* && -z "${seen[$job]:-}" ]] || continue
+    seen[$job]=1
+    [[ "$(cd "$(dirname "$script")" 2>/dev/null && pwd -P)/" == "$here"* && -f "$(dirname "$script")/manifest" ]] ||
+      continue
     while IFS='|' read -r name _ env seed _; do
       queued["$name|$env|$seed"]="$job $script"
     done <"$(dirname "$script")/manifest"
@@ -263,15 +280,18 @@ for k in "${!SB[@]}"; do
 done
 # what sbatch's #SBATCH parser reads otherwise than the shell: a comment, an escape, quotes (and % in --output)
 sbatch_safe() { [[ "$1" != *[%#\\\'\"]* ]]; }
+slurm_out_ok() {  # path
+  ((!SLURM)) || { [[ "$1" != *[[:space:]]* ]] && sbatch_safe "$1"; } ||
+    die "--slurm needs an --out path without spaces, % # \\ ' or \" (sbatch reads them in its own way), not '$1'"
+}
 for o in $SBATCH_ARGS; do
   ((SLURM)) || die "--sbatch-args needs --slurm"
-  [[ "$o" == -* ]] || die "--sbatch-args takes sbatch options of one word each, such as --account=NAME, not '$o'"
+  [[ "$o" == --?* ]] || die "--sbatch-args takes long sbatch options of one word each, such as --account=NAME, not '$o'"
   sbatch_safe "$o" || die "--sbatch-args cannot hold % # \\ ' or \" (sbatch reads them in its own way): '$o'"
   k="${o%%=*}"  # sbatch takes an unambiguous prefix of a long option: --arr is --array
   for own in array output error chdir; do
     [[ ${#k} -gt 3 && "--$own" == "$k"* ]] && die "--sbatch-args cannot set $k (--$own): --slurm sets the array, its output and its folder"
   done
-  [[ "$o" != -[aoeD]* ]] || die "--sbatch-args cannot set ${o:0:2}: --slurm sets the array, its output and its folder"
 done
 
 if [[ -n "$PRESET" ]]; then
@@ -293,14 +313,14 @@ fi
 SEEDS="$(parse_seeds "$SEEDS")" || exit 2
 [[ -n "${ENVS// /}" ]] || die "--envs is empty"
 : "${OUT:=results/benchmark/${PRESET:-custom}}"
+if [[ "$OUT" == /* ]]; then slurm_out_ok "$OUT"; else slurm_out_ok "$PWD/$OUT"; fi
 if ((DRY_RUN && !SLURM)) && [[ ! -d "$OUT" ]]; then  # a local dry run creates nothing
   [[ "$OUT" == /* ]] || OUT="$PWD/$OUT"
 else
   mkdir -p "$OUT" 2>/dev/null || die "cannot create --out '$OUT'"
   OUT="$(cd "$OUT" && pwd)"
 fi
-((!SLURM)) || { [[ "$OUT" != *[[:space:]]* ]] && sbatch_safe "$OUT"; } ||
-  die "--slurm needs an --out path without spaces, % # \\ ' or \" (sbatch reads them in its own way), not '$OUT'"
+slurm_out_ok "$OUT"  # once more as resolved
 
 # the interpreter, as an absolute path: runs start inside $OUT
 PY="${PYTHON:-$(command -v python || command -v python3)}"
@@ -368,14 +388,15 @@ if ((SLURM)); then
     n=$((n + 1)) dir="$stamp-$n"
   done
   for run in "${TODO[@]}"; do echo "$run"; done >"$dir/manifest"
-  SBATCH_OPTS=(--job-name="benchmark-${OUT##*/}" --array="1-${#TODO[@]}${WORKERS:+%$WORKERS}" --output="$dir/task-%a.out"
-               --chdir="$OUT" --cpus-per-task="${SB[cpus-per-task]:-1}")
+  SBATCH_OPTS=(--job-name="benchmark-${OUT##*/}" --array="1-${#TODO[@]}${WORKERS:+%$WORKERS}"
+               --output="$dir/task-%A_%a.out" --chdir="$OUT" --export=ALL --cpus-per-task="${SB[cpus-per-task]:-1}")
   for o in partition time mem gpus; do [[ -z "${SB[$o]:-}" ]] || SBATCH_OPTS+=("--$o=${SB[$o]}"); done
   SBATCH_OPTS+=($SBATCH_ARGS)
   write_array_script "$dir" >"$dir/array.sbatch"
   if ((DRY_RUN)); then
     echo "benchmark.sh: wrote a job array of ${#TODO[@]} runs ($SKIPPED already done) of $OUT: $dir/array.sbatch"
-    echo "submit it with: sbatch $dir/array.sbatch"
+    hand="$(printf '%q ' sbatch "${SBATCH_OPTS[@]}" "$dir/array.sbatch")"
+    echo "submit it with: ${hand% }"
     exit 0
   fi
   # the options on the command line too: there they win over the SBATCH_* variables of the user's environment,
@@ -387,7 +408,7 @@ if ((SLURM)); then
   job="${job%%;*}"  # --parsable prints "id" or "id;cluster"
   echo "$job" >"$dir/job_id"
   echo "benchmark.sh: submitted Slurm job array $job: ${#TODO[@]} runs ($SKIPPED already done) of $OUT"
-  echo "  script $dir/array.sbatch; task i runs line i of its manifest, Slurm's output in task-<i>.out beside it"
+  echo "  script $dir/array.sbatch; task i runs line i of its manifest, Slurm's output in task-${job}_<i>.out beside it"
   echo "  each run logs to $OUT/logs/<config>/<env>__<seed>.log; follow the array with: squeue -j $job"
   echo "when it is done: python plot_results.py $OUT; to rerun what failed or was cut off, run the same command again"
   exit 0

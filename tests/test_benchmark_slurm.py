@@ -3,6 +3,7 @@ queue check, bad input (with stand-ins for sbatch, squeue and scontrol); then a 
 sweep."""
 import os
 import re
+import shlex
 import shutil
 import signal
 import socket
@@ -40,7 +41,8 @@ def fake_tool(bin_dir: Path, name: str, body: str) -> None:
 def slurm_stand_ins(tmp_path):
     """(environment, sbatch's records file) for benchmark.sh with stand-ins first on PATH, in the folder the
     environment's FAKE_BIN names: sbatch (records its arguments and a copy of the script, warns, prints a job id;
-    or fails with FAKE_SBATCH_FAIL), squeue (prints FAKE_SQUEUE) and scontrol (prints FAKE_SCONTROL)."""
+    or fails with FAKE_SBATCH_FAIL), squeue (records its arguments in squeue-calls, prints FAKE_SQUEUE) and
+    scontrol (prints FAKE_SCONTROL)."""
     bin_dir, calls = tmp_path / "bin", tmp_path / "sbatch-calls"
     bin_dir.mkdir()
     fake_tool(bin_dir, "sbatch", f"""
@@ -48,7 +50,7 @@ if [ -n "$FAKE_SBATCH_FAIL" ]; then echo "sbatch: error: $FAKE_SBATCH_FAIL" >&2;
 echo "$@" >> {calls}; for a in "$@"; do last="$a"; done; cp "$last" {calls}.script
 echo "sbatch: warning: a warning" >&2; echo "4242;cluster"
 """)
-    fake_tool(bin_dir, "squeue", 'printf "%b" "$FAKE_SQUEUE"\n')
+    fake_tool(bin_dir, "squeue", f'echo "$@" >> {bin_dir}/squeue-calls; printf "%b" "$FAKE_SQUEUE"\n')
     fake_tool(bin_dir, "scontrol", 'printf "%b" "$FAKE_SCONTROL"\n')
     env = dict(without_slurm_settings(os.environ), PATH=f"{bin_dir}:{os.environ['PATH']}", PYTHON=PY,
                FAKE_BIN=str(bin_dir))
@@ -80,15 +82,16 @@ def test_dry_run_writes_the_array_script_and_its_manifest_and_submits_nothing(tm
     assert res.returncode == 0, res.stderr
     folder = submission(out)
     assert re.fullmatch(r"\d{8}-\d{6}", folder.name)
-    assert res.stdout.splitlines() == [
-        f"benchmark.sh: wrote a job array of 4 runs (0 already done) of {out}: {folder}/array.sbatch",
-        f"submit it with: sbatch {folder}/array.sbatch"]
     assert not calls.exists()  # nothing submitted
-    assert sbatch_lines(folder) == [
-        "#SBATCH --job-name=benchmark-sweep", "#SBATCH --array=1-4%3", f"#SBATCH --output={folder}/task-%a.out",
-        f"#SBATCH --chdir={out}", "#SBATCH --cpus-per-task=2", "#SBATCH --partition=cpu,long",
-        "#SBATCH --time=1-12:00:00", "#SBATCH --mem=4G", "#SBATCH --gpus=a100:1", "#SBATCH --account=rrg-me",
-        "#SBATCH --qos=normal"]
+    options = ["--job-name=benchmark-sweep", "--array=1-4%3", f"--output={folder}/task-%A_%a.out", f"--chdir={out}",
+               "--export=ALL", "--cpus-per-task=2", "--partition=cpu,long", "--time=1-12:00:00", "--mem=4G",
+               "--gpus=a100:1", "--account=rrg-me", "--qos=normal"]
+    assert sbatch_lines(folder) == [f"#SBATCH {o}" for o in options]
+    # the sbatch command to submit it by hand carries the options too (over a user's SBATCH_* variables)
+    wrote, hand = res.stdout.splitlines()
+    assert wrote == f"benchmark.sh: wrote a job array of 4 runs (0 already done) of {out}: {folder}/array.sbatch"
+    assert hand.startswith("submit it with: ")
+    assert shlex.split(hand.removeprefix("submit it with: ")) == ["sbatch", *options, f"{folder}/array.sbatch"]
     script = (folder / "array.sbatch").read_text()
     assert script.splitlines()[-1] == (f'exec {BENCH} --slurm-task {out} {folder}/manifest '
                                        '"${SLURM_ARRAY_TASK_ID:?submit this job array with sbatch}"')
@@ -115,8 +118,8 @@ def test_submits_the_array_with_sbatch_and_prints_the_job_id(tmp_path, slurm_sta
     assert (folder / "job_id").read_text() == "4242\n"
     assert sorted(p.name for p in folder.iterdir()) == ["array.sbatch", "job_id", "manifest"]
     # no --workers: no limit on the tasks at once; one CPU per task by default
-    assert sbatch_lines(folder)[1:5] == ["#SBATCH --array=1-4", f"#SBATCH --output={folder}/task-%a.out",
-                                         f"#SBATCH --chdir={out}", "#SBATCH --cpus-per-task=1"]
+    assert sbatch_lines(folder)[1:6] == ["#SBATCH --array=1-4", f"#SBATCH --output={folder}/task-%A_%a.out",
+                                         f"#SBATCH --chdir={out}", "#SBATCH --export=ALL", "#SBATCH --cpus-per-task=1"]
 
 
 def array_task(folder: Path, index, fake, records, **extra):
@@ -161,6 +164,26 @@ def test_an_array_task_runs_its_manifest_line_as_a_local_sweep_runs_it(tmp_path,
     assert res.returncode != 0 and "submit this job array with sbatch" in res.stderr
 
 
+def test_a_second_copy_of_a_running_task_leaves_it_alone(tmp_path, fake_python):
+    """The same array submitted twice: task 1 of the second copy starts while the first copy's runs."""
+    fake, records = fake_python
+    out = tmp_path / "sweep"
+    assert bench(*FOUR, "--out", str(out), "--slurm", "--dry-run", env=fake_env(fake, records)).returncode == 0
+    folder = submission(out)
+    env = dict(without_slurm_settings(fake_env(fake, records, FAKE_SLEEP="3")), SLURM_ARRAY_TASK_ID="1")
+    first = subprocess.Popen(["bash", str(folder / "array.sbatch")], stdout=subprocess.PIPE, text=True, env=env)
+    deadline = time.monotonic() + 60
+    while not read_records(records):
+        assert time.monotonic() < deadline and first.poll() is None, "the first copy never started"
+        time.sleep(0.1)
+    [run] = (out / "runs").iterdir()
+    second = array_task(folder, 1, fake, records)
+    assert second.returncode == 75 and second.stdout == f"[1/4] ppo {ENV} seed 1 is running elsewhere: left alone\n"
+    assert first.wait(timeout=60) == 0
+    assert list((out / "runs").iterdir()) == [run]  # the first copy's folder was not deleted under it
+    assert (out / "logs" / "ppo" / f"{ENV}__1.done").exists() and len(read_records(records)) == 2
+
+
 def test_a_resubmission_holds_only_the_runs_not_done(tmp_path, fake_python, slurm_stand_ins):
     fake, records = fake_python
     env, calls = slurm_stand_ins
@@ -194,21 +217,26 @@ def test_runs_still_queued_in_an_array_of_the_folder_are_not_started_again(tmp_p
     assert bench(*sweep_of("sac"), "--out", str(out), "--slurm", "--dry-run", env=env).returncode == 0
     queued = f"{link}/slurm/{submission(out).name}/array.sbatch"
     # squeue lists the sac array (submitted through a symlink to the folder) and another folder's array
-    env["FAKE_SQUEUE"] = f"17|/elsewhere/slurm/x/array.sbatch\\n4242|{queued}\\n"
+    # squeue also lists an interactive job (no script: "bash"), and each running task of an array on its own line
+    env["FAKE_SQUEUE"] = f"17|/elsewhere/slurm/x/array.sbatch\\n9|bash\\n4242|{queued}\\n4242|{queued}\\n"
     message = (f"error: sac {ENV} seed 1 is still in the queue, in Slurm job 4242 ({queued}): "
                "wait for it (squeue -j 4242) or cancel it (scancel 4242)\n")
     for extra in (["--slurm"], ["--slurm", "--dry-run"], []):  # a resubmission, and a local sweep, of those runs
         res = bench(*FOUR, "--out", str(out), *extra, env=env)
         assert res.returncode == 2 and res.stderr == message
     assert not calls.exists() and not (out / "logs").exists() and len(list((out / "slurm").iterdir())) == 1
+    # all the user's queued and running jobs, whatever SQUEUE_* variables would filter
+    user = subprocess.run(["id", "-un"], capture_output=True, text=True).stdout.strip()
+    assert Path(env["FAKE_BIN"], "squeue-calls").read_text().splitlines()[0] == f"-a -h -t PD,R,CG,CF,S -u {user} -o %F|%o"
     # the folder's runs that no queued array holds go ahead: ppo's, while sac's are queued
     res = bench(*sweep_of("ppo"), "--out", str(out), "--slurm", env=env)
     assert res.returncode == 0 and "submitted Slurm job array 4242: 2 runs (0 already done)" in res.stdout
     # a squeue that fails warns and stops nothing
     fake_tool(Path(env["FAKE_BIN"]), "squeue", "echo 'squeue: error: Unable to contact slurm controller' >&2; exit 1\n")
     res = bench(*FOUR, "--out", str(out), "--slurm", "--dry-run", env=env)
-    assert res.returncode == 0 and res.stderr == (f"benchmark.sh: warning: squeue failed, so runs of {out} still queued "
-                                                  "in Slurm cannot be left out\n")
+    assert res.returncode == 0 and res.stderr == ("benchmark.sh: warning: squeue failed (squeue: error: Unable to "
+                                                  f"contact slurm controller), so runs of {out} still queued in Slurm "
+                                                  "cannot be left out\n")
 
 
 def test_a_sweep_larger_than_the_clusters_arrays_is_refused(tmp_path, slurm_stand_ins):
@@ -272,8 +300,9 @@ def test_without_sbatch_only_a_dry_run_works(tmp_path):
     (["--slurm", "--sbatch-args", "--array=1-3"], "error: --sbatch-args cannot set --array (--array): --slurm sets"),
     (["--slurm", "--sbatch-args", "--arr=1-3"], "error: --sbatch-args cannot set --arr (--array): --slurm sets"),
     (["--slurm", "--sbatch-args", "--chdir=/"], "error: --sbatch-args cannot set --chdir (--chdir): --slurm sets"),
-    (["--slurm", "--sbatch-args", "-o x.out"], "error: --sbatch-args cannot set -o: --slurm sets the array, its output"),
-    (["--slurm", "--sbatch-args", "--account rrg"], "error: --sbatch-args takes sbatch options of one word each"),
+    (["--slurm", "--sbatch-args", "-o x.out"], "error: --sbatch-args takes long sbatch options of one word each"),
+    (["--slurm", "--sbatch-args", "-Ha1-9"], "error: --sbatch-args takes long sbatch options of one word each"),
+    (["--slurm", "--sbatch-args", "--account rrg"], "error: --sbatch-args takes long sbatch options of one word each"),
     (["--slurm", "--sbatch-args", "--comment=a#b"], "error: --sbatch-args cannot hold % # \\ ' or \" (sbatch reads"),
 ])
 def test_bad_slurm_input_gives_one_error_line(tmp_path, args, message):
@@ -288,6 +317,7 @@ def test_an_out_path_sbatch_would_misread_is_refused(tmp_path, name):
     res = bench("--dry-run", "--algos", "ppo", "--slurm", "--out", str(tmp_path / name))
     assert res.returncode == 2 and res.stderr == ("error: --slurm needs an --out path without spaces, % # \\ ' or \" "
                                                   f"(sbatch reads them in its own way), not '{tmp_path / name}'\n")
+    assert list(tmp_path.iterdir()) == []  # and it was not created
 
 
 @pytest.mark.parametrize("args, message", [
@@ -421,20 +451,20 @@ def slurm():
         shutil.rmtree(d, ignore_errors=True)
 
 
-def in_queue(job, env) -> bool:
-    return bool(subprocess.run(["squeue", "-h", "-j", job, "-o", "%i"], capture_output=True, text=True,
-                               env=env).stdout.strip())
+def wait_out_of_queue(job, env, timeout):
+    """Polls squeue until job `job` has left the queue; cancels it and fails after timeout seconds."""
+    deadline = time.monotonic() + timeout
+    while subprocess.run(["squeue", "-h", "-j", job, "-o", "%i"], capture_output=True, text=True, env=env).stdout.strip():
+        if time.monotonic() > deadline:
+            subprocess.run(["scancel", job], env=env)
+            pytest.fail(f"Slurm job {job} did not leave the queue within {timeout} s")
+        time.sleep(0.5)
 
 
 def wait_for_array(job, env, timeout=300):
-    """Polls squeue until array job `job` has left the queue (bounded by timeout), then returns {task: (state,
-    exit code)} from scontrol, which keeps finished jobs for MinJobAge (600 s here; there is no accounting for sacct)."""
-    deadline = time.monotonic() + timeout
-    while in_queue(job, env):
-        if time.monotonic() > deadline:
-            subprocess.run(["scancel", job], env=env)
-            pytest.fail(f"Slurm job {job} did not finish within {timeout} s")
-        time.sleep(1)
+    """Waits for array job `job` to finish, then returns {task: (state, exit code)} from scontrol, which keeps
+    finished jobs for MinJobAge (600 s here; there is no accounting for sacct)."""
+    wait_out_of_queue(job, env, timeout)
     shown = subprocess.run(["scontrol", "-o", "show", "job", job], capture_output=True, text=True, env=env).stdout
     fields = [dict(f.split("=", 1) for f in ln.split() if "=" in f) for ln in shown.splitlines()]
     return {int(f["ArrayTaskId"]): (f["JobState"], f["ExitCode"]) for f in fields}
@@ -450,7 +480,7 @@ def submit(env, *args):
 def test_a_sweep_runs_as_a_job_array_on_a_real_slurm(slurm, tmp_path):
     out = tmp_path / "sweep"
     options = ["--algos", "ppo_plus", "--seeds", "1-2", "--total-timesteps", "400", "--out", str(out), "--slurm",
-               "--time", "00:10:00"]
+               "--time", "00:10:00", "--mem", "100", "--workers", "2"]
     flags = ["--", "--num-steps", "200", "--minibatch-size", "100", "--buffer-size", "400", "--eval-every", "200",
              "--eval-episodes", "1"]
     sweep = [*options, *flags]
@@ -459,10 +489,7 @@ def test_a_sweep_runs_as_a_job_array_on_a_real_slurm(slurm, tmp_path):
     again = bench("--envs", ENV, *sweep, env=slurm)
     assert again.returncode == 2 and f"is still in the queue, in Slurm job {held} " in again.stderr, again.stderr
     subprocess.run(["scancel", held], env=slurm, check=True)
-    deadline = time.monotonic() + 60
-    while in_queue(held, slurm):
-        assert time.monotonic() < deadline, f"scancel {held} did not take it out of the queue"
-        time.sleep(0.5)
+    wait_out_of_queue(held, slurm, timeout=60)
     assert not (out / "logs").exists()  # no task of it ran
 
     job, printed = submit(slurm, "--envs", ENV, *sweep)
@@ -480,7 +507,7 @@ def test_a_sweep_runs_as_a_job_array_on_a_real_slurm(slurm, tmp_path):
         # the node as Slurm names it (slurm.conf's NodeName), which is not this machine's hostname
         assert log[0] == f"# in {out} on localhost, Slurm job {job}_{task} with OMP_NUM_THREADS=1: {cmd}"
         assert [ln.split()[0] for ln in log if "eval/episodic_return=" in ln] == ["global_step=200", "global_step=400"]
-        assert (folder / f"task-{task}.out").read_text().splitlines()[-1].startswith(
+        assert (folder / f"task-{job}_{task}.out").read_text().splitlines()[-1].startswith(
             f"[{task}/2] done  ppo_plus {ENV} seed {seed}")
     # plot_results.py reads the cluster's sweep as a local one: the table holds the two final returns
     plotted = subprocess.run([PY, str(ROOT / "plot_results.py"), str(out), "--bin-size", "200", "--resamples", "200"],
