@@ -37,7 +37,7 @@ on a Slurm cluster, instead of running here
                         with --dry-run, write the script and its manifest but submit nothing
   --partition P  --cpus-per-task N (default 1; the run's OMP_NUM_THREADS)  --time T (HH:MM:SS or D-HH:MM:SS)
   --mem M (megabytes, or 4G)  --gpus G (a count, or TYPE:COUNT)              the array tasks' sbatch options
-  --sbatch-args "OPTS"  more sbatch options, each one word (e.g. "--account=rrg-me --qos=normal")
+  --sbatch-args "OPTS"  more sbatch options, long ones of one word each (e.g. "--account=rrg-me --qos=normal")
   --workers N           with --slurm: at most N tasks of the array at once (--array=1-K%N); no limit by default
 The script goes to <out>/slurm/<time>/array.sbatch; its task i runs line i of manifest beside it
 ("config|algo|env|seed|command") through `benchmark.sh --slurm-task`, with the same log and .done marker as a
@@ -437,7 +437,6 @@ on_signal() {  # exit status: 128 + the signal's number
 }
 trap 'on_signal 130' INT
 trap 'on_signal 143' TERM
-
 
 echo "benchmark.sh: ${#TODO[@]} runs to do ($SKIPPED already done) in $OUT, $WORKERS at a time"
 i=0
