@@ -196,7 +196,7 @@ lock_out() {  # one benchmark.sh at a time per sweep folder: two would delete ea
 }
 refuse_queued_runs() {  # a run of the sweep still queued or running in an array of this folder must not start again
   [[ -d "$OUT/slurm" ]] && command -v squeue >/dev/null || return 0
-  local listed job script here name env seed run
+  local listed job script folder here name env seed run
   local -A queued=() seen=()
   here="$(cd "$OUT" && pwd -P)/slurm/"  # squeue names the script by the path it was submitted with
   # every queued or running job of the user's, whatever SQUEUE_* variables would filter out
@@ -207,12 +207,11 @@ refuse_queued_runs() {  # a run of the sweep still queued or running in an array
   fi
   while IFS='|' read -r job script; do
     [[ "$job" =~ ^[0-9]+$ && "$script" == /* && -z "${seen[$job]:-}" ]] || continue
-    seen[$job]=1
-    [[ "$(cd "$(dirname "$script")" 2>/dev/null && pwd -P)/" == "$here"* && -f "$(dirname "$script")/manifest" ]] ||
-      continue
+    seen[$job]=1 folder="$(dirname "$script")"
+    [[ "$(cd "$folder" 2>/dev/null && pwd -P)/" == "$here"* && -f "$folder/manifest" ]] || continue
     while IFS='|' read -r name _ env seed _; do
       queued["$name|$env|$seed"]="$job $script"
-    done <"$(dirname "$script")/manifest"
+    done <"$folder/manifest"
   done <<<"$listed"
   for run in "${TODO[@]}"; do
     IFS='|' read -r name _ env seed _ <<<"$run"

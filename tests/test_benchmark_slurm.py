@@ -194,7 +194,17 @@ def test_a_resubmission_holds_only_the_runs_not_done(tmp_path, fake_python, slur
     all_runs = (first / "manifest").read_text().splitlines()
     assert array_task(first, 1, fake, records).returncode == 0
     assert array_task(first, 4, fake, records, FAKE_EXIT="1").returncode == 1  # failed
-    # task 2 was cut off by its time limit (no marker), task 3 never ran
+    # task 2 is cut off by its time limit: Slurm TERMs the whole task, which leaves a partial folder and no marker
+    cut = subprocess.Popen(["bash", str(first / "array.sbatch")], start_new_session=True, stdout=subprocess.DEVNULL,
+                           env=dict(without_slurm_settings(env), SLURM_ARRAY_TASK_ID="2", FAKE_SLEEP="60"))
+    deadline = time.monotonic() + 60
+    while len(read_records(records)) < 5:  # the two runs before wrote start and end, this one its start
+        assert time.monotonic() < deadline and cut.poll() is None, "task 2 never started"
+        time.sleep(0.1)
+    os.killpg(cut.pid, signal.SIGTERM)
+    cut.wait(timeout=30)
+    [partial] = (out / "runs").glob(f"{ENV}__ppo__2__*")
+    # and task 3 never ran
     res = bench(*FOUR, "--out", str(out), "--slurm", env=env)
     assert res.returncode == 0, res.stderr
     assert "3 runs (1 already done)" in res.stdout
@@ -203,6 +213,8 @@ def test_a_resubmission_holds_only_the_runs_not_done(tmp_path, fake_python, slur
     assert "#SBATCH --array=1-3" in sbatch_lines(second)
     for i in (1, 2, 3):
         assert array_task(second, i, fake, records).returncode == 0
+    [redone] = (out / "runs").glob(f"{ENV}__ppo__2__*")  # the partial folder replaced, one folder per run
+    assert redone != partial
     res = bench(*FOUR, "--out", str(out), "--slurm", env=env)
     assert res.returncode == 0 and res.stdout.startswith(f"benchmark.sh: nothing to submit: all 4 runs in {out} are done")
     assert len(list((out / "slurm").iterdir())) == 2 and len(calls.read_text().splitlines()) == 2
@@ -216,8 +228,8 @@ def test_runs_still_queued_in_an_array_of_the_folder_are_not_started_again(tmp_p
     link.symlink_to(out)
     assert bench(*sweep_of("sac"), "--out", str(out), "--slurm", "--dry-run", env=env).returncode == 0
     queued = f"{link}/slurm/{submission(out).name}/array.sbatch"
-    # squeue lists the sac array (submitted through a symlink to the folder) and another folder's array
-    # squeue also lists an interactive job (no script: "bash"), and each running task of an array on its own line
+    # squeue lists the sac array (submitted through a symlink to the folder) once per running task, another
+    # folder's array, and an interactive job (no script: "bash")
     env["FAKE_SQUEUE"] = f"17|/elsewhere/slurm/x/array.sbatch\\n9|bash\\n4242|{queued}\\n4242|{queued}\\n"
     message = (f"error: sac {ENV} seed 1 is still in the queue, in Slurm job 4242 ({queued}): "
                "wait for it (squeue -j 4242) or cancel it (scancel 4242)\n")
@@ -284,6 +296,7 @@ def test_without_sbatch_only_a_dry_run_works(tmp_path):
     assert res.returncode == 2 and res.stderr == ("error: sbatch is not on PATH: --slurm submits with Slurm's sbatch "
                                                   "(with --dry-run it only writes the job array)\n")
     assert bench(*FOUR, "--out", str(tmp_path / "sweep"), "--slurm", "--dry-run", env=env).returncode == 0
+    assert len((submission(tmp_path / "sweep") / "manifest").read_text().splitlines()) == 4
 
 
 @pytest.mark.parametrize("args, message", [
