@@ -61,11 +61,13 @@ class Args:
     gamma: float = 0.99
     """the discount factor gamma"""
     gae_lambda: float = 0.5
-    """the lambda of the soft GAE (0: the one-step advantage of eq. 5, "no GAE" of Fig. 7; Fig. 9)"""
+    """the lambda of the soft GAE over V (0: the one-step advantage of eq. 5 with Q, "no GAE" of Fig. 7; Fig. 9)"""
     minibatch_size: int = 250
     """the minibatch size of both the critic and the actor updates"""
     update_epochs: int = 10
     """the number of epochs per update; each is one critic pass over B, then one actor pass over D"""
+    min_critic_minibatches: int = 100
+    """the critic takes at least this many minibatches per epoch, drawn with replacement while B is small (authors' code)"""
     clip_coef: float = 0.25
     """the PPO surrogate clipping coefficient"""
     max_grad_norm: float = 0.5
@@ -80,8 +82,8 @@ class Args:
     """the width of the two hidden layers of the actor and of each critic"""
     alpha: Optional[float] = None
     """a fixed entropy temperature; by default it is tuned automatically, starting at 1.0"""
-    target_entropy_scale: float = 1.0
-    """the target entropy of the temperature tuning is -scale * action_dim"""
+    target_entropy_scale: float = 0.5
+    """the target entropy of the temperature tuning is -scale * action_dim nats of x = tanh(u) (authors' code: 0.5)"""
     alpha_min: float = 1e-3
     """the lower bound of the tuned temperature"""
     eval_every: int = 20000
@@ -119,6 +121,7 @@ def check_args(args: Args) -> None:
         (args.min_target and args.num_critics < 2, "--min-target needs --num-critics 2 or more"),
         (args.num_action_samples < 1, "--num-action-samples must be at least 1"),
         (args.update_epochs < 1, "--update-epochs must be at least 1"),
+        (args.min_critic_minibatches < 0, "--min-critic-minibatches must be non-negative"),
         (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
         (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
         (args.alpha is not None and not args.entropy, "--alpha and --no-entropy contradict each other"),
@@ -229,7 +232,7 @@ class Actor(nn.Module):
         return torch.tanh(u) if self.bounded else u
 
     def log_prob(self, mean: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return policy_log_prob(mean, log_std, u, self.action_scale, self.bounded)
+        return policy_log_prob(mean, log_std, u, self.bounded)
 
     def sample(self, obs: torch.Tensor, num_samples: Optional[int] = None):
         """u ~ N(mean, std) ([num_samples, B, A] when num_samples is given) and log pi of it."""
@@ -261,15 +264,17 @@ class Critics(nn.Module):
 LOG2 = math.log(2.0)
 
 
-def policy_log_prob(mean, log_std, u, action_scale, bounded: bool) -> torch.Tensor:
-    """log pi(a|s) of the env action a = bias + scale * tanh(u), from the stored pre-tanh sample u (§4.1):
-    log N(u; mean, std) - sum log(1 - tanh(u)^2) - sum log(scale), with the stable identity
-    log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)); never atanh(a). Unbounded: no tanh term."""
+def policy_log_prob(mean, log_std, u, bounded: bool) -> torch.Tensor:
+    """log pi(x|s) of the policy's own action x = tanh(u) in [-1, 1]^d, from the stored pre-tanh sample u (§4.1):
+    log N(u; mean, std) - sum log(1 - tanh(u)^2), with the stable identity log(1 - tanh(u)^2) = 2 (log 2 - u -
+    softplus(-2u)); never atanh(x). Unbounded: x = u, no tanh term. The rescaling to the env's Box is left out,
+    as in the authors' code: its constant -sum log(scale) cancels in the PPO ratio, and elsewhere it would add
+    -alpha sum log(scale) to every soft reward and shift the entropy target (15.6 nats on Humanoid's +-0.4)."""
     z = (u - mean) * torch.exp(-log_std)
     logp = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
     if bounded:
         logp = logp - (2.0 * (LOG2 - u - F.softplus(-2.0 * u))).sum(-1)
-    return logp - torch.log(action_scale).sum()
+    return logp
 
 
 def critic_targets(critics, actor, next_obs, rewards, terminations, gamma: float, alpha, min_target: bool):
@@ -295,28 +300,45 @@ def soft_values(critics, actor, obs, alpha, num_samples: int, chunk: int = 500) 
 
 
 def soft_gae(q_taken, alpha_logp, rewards, values, next_values, terminations, dones, gamma: float, lam: float):
-    """Soft GAE over a rollout of [T, N] tensors (§4.3 and Algorithm 1 line 19).
+    """Soft advantages over a rollout of [T, N] tensors (§4.3 and Algorithm 1 line 19), in the authors' two forms.
 
-    q_taken = mean_i Q_i(s_t, a_t), alpha_logp = alpha log pi(a_t|s_t), values = V(s_t), next_values = V(s'_t)
-    where s'_t is the true next observation (the final one on truncation, next_obs after the last step);
-    inside an episode s'_t is s_{t+1}, so next_values[t] must equal values[t + 1] there.
-    It is the advantage of the soft lambda-return G_t = (1-lam)(q_taken - alpha_logp)
-    + lam (r_t - alpha_logp + gamma (1 - term_t) G_{t+1}), with G_{t+1} = V(s'_t) where the episode or the
-    rollout is cut. In TD-residual form, A_t = (1-lam) A^Q_t + lam delta_t + gamma lam (1 - done_t) A_{t+1} with
-    A^Q_t = q_taken - alpha_logp - V(s_t) (eq. 5) and delta_t = r_t - alpha_logp + gamma (1 - term_t) V(s'_t) - V(s_t).
-    lam = 0 gives eq. 5 exactly; lam = 1 the soft Monte-Carlo return minus V(s_t)."""
-    one_step = q_taken - alpha_logp - values
+    q_taken = mean_i Q_i(s_t, a_t), alpha_logp = alpha log pi(a_t|s_t), values = V(s_t) (eq. 5's baseline),
+    next_values = V(s'_t) where s'_t is the true next observation (the final one on truncation, next_obs after the
+    last step); inside an episode s'_t is s_{t+1}, so next_values[t] must equal values[t + 1] there.
+    lam > 0: GAE over soft TD residuals on V alone ("Can also use GAE-lambda"),
+        delta_t = r_t - alpha_logp_t + gamma (1 - term_t) V(s'_t) - V(s_t),  A_t = delta_t + gamma lam (1 - done_t) A_{t+1},
+        and nothing continues past the rollout's last step; q_taken is not used.
+    lam = 0: the estimator changes form, as in the authors' code: eq. 5 exactly (the "no GAE" of Fig. 7),
+        A_t = q_taken_t - alpha_logp_t - V(s_t), which uses the critics' Q(s_t, a_t) and no reward."""
+    if lam == 0.0:
+        return q_taken - alpha_logp - values
     deltas = rewards - alpha_logp + gamma * (1.0 - terminations) * next_values - values
-    residuals = (1.0 - lam) * one_step + lam * deltas
     # the backward recursion runs in NumPy: thousands of tiny torch ops would cost more than the critic pass
-    residuals = residuals.cpu().numpy()
+    deltas = deltas.cpu().numpy()
     decay = (gamma * lam * (1.0 - dones)).cpu().numpy()
-    advantages = np.zeros_like(residuals)
-    running = np.zeros_like(residuals[0])  # the rollout's cut: nothing continues past its last step
-    for t in reversed(range(len(residuals))):
-        running = residuals[t] + decay[t] * running
+    advantages = np.zeros_like(deltas)
+    running = np.zeros_like(deltas[0])  # the rollout's cut: nothing continues past its last step
+    for t in reversed(range(len(deltas))):
+        running = deltas[t] + decay[t] * running
         advantages[t] = running
     return torch.as_tensor(advantages, device=rewards.device)
+
+
+def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
+    """1 - Var(target - predicted) / Var(target), as CleanRL logs it (nan when the target is constant)."""
+    var = target.var()
+    return float("nan") if var == 0 else (1.0 - (target - predicted).var() / var).item()
+
+
+def critic_minibatches(buffer_len: int, minibatch_size: int, min_minibatches: int, device) -> torch.Tensor:
+    """Indices of one critic pass over B (Algorithm 1 lines 11-12, N_c) as [n, minibatch_size]: a shuffle of B cut
+    into len(B) // minibatch_size minibatches, or, while that is fewer than min_minibatches, min_minibatches
+    minibatches drawn uniformly with replacement, as the authors do "to maintain some fairness between the
+    off-policy and on-policy critics"."""
+    n = buffer_len // minibatch_size
+    if n < min_minibatches:
+        return torch.randint(buffer_len, (min_minibatches, minibatch_size), device=device)
+    return torch.randperm(buffer_len, device=device)[: n * minibatch_size].reshape(n, minibatch_size)
 
 
 def ppo_policy_loss(newlogp, oldlogp, advantages, clip_coef: float):
@@ -522,12 +544,12 @@ def train(args: Args, device):
         timings = dict(critic=0.0, advantage=0.0, actor=0.0)
         critic_steps = 0
         for epoch in range(args.update_epochs):
-            # ---- critic pass over B (Algorithm 1 lines 11-15)
+            # ---- critic pass over B (Algorithm 1 lines 11-15), N_c = max(len(B) // minibatch, the floor)
             t0 = time.time()
             alpha = current_alpha()
-            perm = torch.randperm(len(buffer), device=device)
-            for start in range(0, len(buffer) - args.minibatch_size + 1, args.minibatch_size):
-                obs_b, act_b, rew_b, next_obs_b, term_b = buffer.get(perm[start : start + args.minibatch_size])
+            minibatches = critic_minibatches(len(buffer), args.minibatch_size, args.min_critic_minibatches, device)
+            for idx in minibatches:
+                obs_b, act_b, rew_b, next_obs_b, term_b = buffer.get(idx)
                 targets = critic_targets(critics, actor, next_obs_b, rew_b, term_b, args.gamma, alpha, args.min_target)
                 q_values = critics(obs_b, act_b)
                 qf_loss = F.mse_loss(q_values, targets, reduction="none").mean(1).sum()
@@ -537,14 +559,15 @@ def train(args: Args, device):
                 critic_steps += 1
             timings["critic"] += time.time() - t0
 
-            # ---- soft advantages on D with the updated critics (eq. 5, soft GAE)
+            # ---- soft advantages on D with the updated critics (eq. 5, soft GAE); the soft reward's
+            # alpha log pi(a_t|s_t) is the behaviour policy's, stored at collection (as the authors do): the
+            # surrogate (eq. 3) estimates the advantage of the policy that collected D
             t0 = time.time()
             with torch.no_grad():
                 values = soft_values(critics, actor, D["obs"], alpha, args.num_action_samples)
                 next_values = torch.cat([values[1:], torch.zeros_like(values[:1])])
                 next_values[cut] = soft_values(critics, actor, D["next_obs"][cut], alpha, args.num_action_samples)
-                mean, log_std = actor(D["obs"])
-                alpha_logp = alpha * actor.log_prob(mean, log_std, D["u"])
+                alpha_logp = alpha * D["logp"]
                 q_taken = critics(D["obs"], D["actions"]).mean(0)
                 advantages = soft_gae(q_taken, alpha_logp, D["rewards"], values, next_values,
                                       D["terminations"], D["dones"], args.gamma, args.gae_lambda).reshape(-1)
@@ -574,7 +597,15 @@ def train(args: Args, device):
                         log_alpha.clamp_(min=math.log(args.alpha_min))
             timings["actor"] += time.time() - t0
 
+        # ---- how well the critics fit D after the last critic pass: Q-bar(s_t, a_t) against the soft return
+        # G_t = r_t - alpha log pi_t + gamma (1 - term_t) G_{t+1}, bootstrapped from V at cuts (soft GAE at lam = 1)
+        with torch.no_grad():
+            soft_return = values + soft_gae(q_taken, alpha_logp, D["rewards"], values, next_values,
+                                            D["terminations"], D["dones"], args.gamma, 1.0)
+
         # ---- logging (CleanRL keys), once per update so the hot loops never call .item()
+        writer.add_scalar("losses/explained_variance", explained_variance(q_taken, soft_return), global_step)
+        writer.add_scalar("charts/critic_minibatches", len(minibatches), global_step)
         writer.add_scalar("charts/learning_rate", args.learning_rate, global_step)
         writer.add_scalar("charts/buffer_size", len(buffer), global_step)
         writer.add_scalar("losses/qf_loss", qf_loss.item() / args.num_critics, global_step)

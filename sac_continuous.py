@@ -78,7 +78,9 @@ class Args:
     alpha: float = 0.2
     """entropy regularization coefficient (used only with --no-autotune)"""
     autotune: bool = True
-    """automatic tuning of the entropy coefficient towards the target entropy -action_dim"""
+    """automatic tuning of the entropy coefficient towards the target entropy -scale * action_dim"""
+    target_entropy_scale: float = 1.0
+    """the target entropy is -scale * action_dim nats of the env action (CleanRL: 1.0; the PPO+ authors' SAC: 0.5)"""
     hidden_size: int = 256
     """the width of the two hidden layers of the actor and of each critic"""
     eval_every: int = 20000
@@ -304,7 +306,7 @@ def make_learner(obs_dim: int, action_space: gym.spaces.Box, args: Args, device)
     log_alpha = torch.zeros(1, device=device, requires_grad=args.autotune)
     return SimpleNamespace(
         actor=actor, qf=qf, qf_target=qf_target, log_alpha=log_alpha, autotune=args.autotune,
-        target_entropy=-float(act_dim),
+        target_entropy=-args.target_entropy_scale * act_dim,
         alpha=log_alpha.detach().exp() if args.autotune else torch.tensor(args.alpha, device=device),
         q_optimizer=optim.Adam(qf.parameters(), lr=args.q_lr, **fused),
         actor_optimizer=optim.Adam(actor.parameters(), lr=args.policy_lr, **fused),

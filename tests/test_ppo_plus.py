@@ -12,6 +12,8 @@ from torch.distributions import AffineTransform, Normal, TanhTransform, Transfor
 import ppo_plus_continuous as ppo
 from conftest import (
     assert_one_error_line,
+    gae_case,
+    reference_gae,
     assert_one_video_per_evaluation,
     assert_same_seed_gives_identical_metrics,
     count_real_env_steps,
@@ -23,7 +25,8 @@ TINY = ["--num-steps", "200", "--minibatch-size", "50", "--buffer-size", "400", 
         "--update-epochs", "2", "--eval-episodes", "1", "--eval-every", "200", "--num-action-samples", "2",
         "--hidden-size", "64", "--no-progress-bar", "--no-cuda"]
 LOSS_KEYS = {"losses/qf_loss", "losses/qf_values", "losses/policy_loss", "losses/approx_kl", "losses/clipfrac",
-             "losses/alpha", "losses/entropy", "charts/SPS", "eval/episodic_return", "time/critic_step_ms"}
+             "losses/alpha", "losses/entropy", "charts/SPS", "eval/episodic_return", "time/critic_step_ms",
+             "losses/explained_variance", "charts/critic_minibatches"}
 
 
 def run(*flags):
@@ -46,7 +49,7 @@ def test_log_prob_is_finite_for_every_stored_u_and_matches_float64():
     # stored samples sit near their mean (|z| <= 1.5 here) while the mean itself may sit deep in saturation
     u = torch.linspace(-50, 50, 20001).unsqueeze(-1)
     mean, log_std = u + 1.2 * torch.sin(3 * u), torch.full_like(u, -0.2)
-    logp = ppo.policy_log_prob(mean, log_std, u, torch.ones(1), bounded=True)
+    logp = ppo.policy_log_prob(mean, log_std, u, bounded=True)
     assert torch.isfinite(logp).all()
 
     naive32 = (Normal(mean, log_std.exp()).log_prob(u) - torch.log(1 - torch.tanh(u) ** 2)).sum(-1)
@@ -58,21 +61,52 @@ def test_log_prob_is_finite_for_every_stored_u_and_matches_float64():
     assert (logp.double() - reference).abs().max() < 1e-4
 
 
-def test_log_prob_equals_torch_tanh_transformed_normal_with_rescaling():
+def test_log_prob_equals_torch_tanh_transformed_normal_of_the_policy_action():
     torch.manual_seed(0)
-    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 1.0])
-    scale, bias = (high - low) / 2, (high + low) / 2
     mean, log_std = torch.randn(500, 2), torch.rand(500, 2) - 1.0
+    dist = TransformedDistribution(Normal(mean.double(), log_std.double().exp()), [TanhTransform()])
     u = (torch.rand(500, 2) * 10 - 5) * 0.999  # |u| < 5
-    ours = ppo.policy_log_prob(mean, log_std, u, scale, bounded=True)
-    dist = TransformedDistribution(Normal(mean.double(), log_std.double().exp()),
-                                   [TanhTransform(), AffineTransform(bias.double(), scale.double())])
-    reference = dist.log_prob(bias + scale * torch.tanh(u.double())).sum(-1)
-    assert torch.allclose(ours.double(), reference, atol=1e-3)  # atanh(a) in the reference loses digits near |u|=5
+    ours = ppo.policy_log_prob(mean, log_std, u, bounded=True)
+    reference = dist.log_prob(torch.tanh(u.double())).sum(-1)
+    assert torch.allclose(ours.double(), reference, atol=1e-3)  # atanh(x) in the reference loses digits near |u|=5
     inner = torch.rand(500, 2) * 4 - 2  # |u| < 2, where the reference's atanh is exact to float64
-    ours = ppo.policy_log_prob(mean, log_std, inner, scale, bounded=True)
-    reference = dist.log_prob(bias + scale * torch.tanh(inner.double())).sum(-1)
+    ours = ppo.policy_log_prob(mean, log_std, inner, bounded=True)
+    reference = dist.log_prob(torch.tanh(inner.double())).sum(-1)
     assert torch.allclose(ours.double(), reference, atol=1e-5)
+
+
+def test_log_prob_is_in_the_policy_units_whatever_the_env_bounds():
+    """The same weights under +-0.4 and +-1 bounds give the same log pi: no -sum log(scale) term."""
+    torch.manual_seed(0)
+    narrow = ppo.Actor(3, box([-0.4] * 17, [0.4] * 17), 16, layer_norm=True, bounded=True)
+    wide = ppo.Actor(3, box([-1] * 17, [1] * 17), 16, layer_norm=True, bounded=True)
+    wide.load_state_dict(narrow.state_dict() | {k: v for k, v in wide.state_dict().items() if k.startswith("action")})
+    obs = torch.randn(5, 3)
+    torch.manual_seed(1)
+    u, logp_narrow = narrow.sample(obs)
+    torch.manual_seed(1)
+    _, logp_wide = wide.sample(obs)
+    torch.testing.assert_close(logp_narrow, logp_wide)
+    assert torch.allclose(narrow.env_action(narrow.squash(u)), 0.4 * wide.env_action(wide.squash(u)))
+
+
+def test_soft_rewards_targets_and_temperature_do_not_depend_on_the_action_bounds(in_tmp, monkeypatch):
+    """Hopper behind RescaleAction to +-0.4 is the same task as Hopper at +-1 for a policy in tanh units: a seeded run
+    logs the same alpha, entropy, Q values, critic loss and advantages (today's Humanoid has +-0.4 on 17 dims)."""
+    runs, make_env = [], ppo.make_env
+    for low in (-1.0, -0.4):
+        rescale = lambda env_id, render_mode=None, low=low: gym.wrappers.RescaleAction(
+            make_env(env_id, render_mode), np.float32(low), np.float32(-low))
+        monkeypatch.setattr(ppo, "make_env", rescale)
+        (in_tmp / str(low)).mkdir()
+        monkeypatch.chdir(in_tmp / str(low))  # runs started within one second share a run name
+        out = run("--total-timesteps", "600", "--seed", "2")
+        assert out.actor.action_scale[0].item() == pytest.approx(-low)
+        runs.append(read_scalars(out.run_dir))
+    for key in ("losses/alpha", "losses/entropy", "losses/qf_values", "losses/qf_loss", "losses/advantage_mean",
+                "losses/policy_loss", "eval/episodic_return"):
+        np.testing.assert_allclose([v for _, v in runs[1][key]], [v for _, v in runs[0][key]], rtol=1e-4, atol=1e-5,
+                                   err_msg=key)
 
 
 # ---------------------------------------------------------------- 2. no bogus transitions
@@ -94,39 +128,38 @@ def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_obser
 
 
 # ---------------------------------------------------------------- 3. soft GAE and eq. 5
-def reference_soft_advantages(q, alpha_logp, r, v, v_next, term, trunc, gamma, lam):
-    """Per-env loop over the soft lambda-return G_t, written in return form."""
+def authors_soft_gae(alpha_logp, r, v, v_next, term, trunc, gamma, lam):
+    """The authors' estimator as a plain per-env loop: GAE over the soft TD residuals on V alone,
+    delta_t = r_t - alpha log pi_t + gamma (1 - term_t) V(s'_t) - V(s_t), A_t = delta_t + gamma lam (1 - done_t) A_{t+1},
+    with our truncation handling (a truncated step bootstraps from V(s'_t) instead of getting advantage 0)."""
     T, N = r.shape
     adv = np.zeros((T, N))
     for n in range(N):
-        G_next = None
+        following = 0.0  # nothing continues past the rollout's last step
         for t in reversed(range(T)):
-            cut = term[t, n] or trunc[t, n] or t == T - 1
-            tail = v_next[t, n] if cut else G_next
-            G = (1 - lam) * (q[t, n] - alpha_logp[t, n]) + lam * (r[t, n] - alpha_logp[t, n]
-                                                                  + gamma * (1 - term[t, n]) * tail)
-            adv[t, n] = G - v[t, n]
-            G_next = G
+            delta = r[t, n] - alpha_logp[t, n] + gamma * (1 - term[t, n]) * v_next[t, n] - v[t, n]
+            done = term[t, n] or trunc[t, n]
+            adv[t, n] = delta + (0.0 if done else gamma * lam * following)
+            following = adv[t, n]
     return adv
 
 
-def test_soft_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_cut():
-    rng = np.random.default_rng(0)
-    T, N, gamma = 12, 2, 0.99
-    q, alp, r, v, vn = (rng.normal(size=(T, N)) for _ in range(5))
-    term, trunc = np.zeros((T, N)), np.zeros((T, N))
-    term[3, 0], trunc[7, 0], trunc[2, 1], term[9, 1] = 1, 1, 1, 1
-    cut = (term + trunc) > 0
-    cut[-1] = True
-    vn = np.where(cut, vn, np.roll(v, -1, axis=0))  # inside an episode s'_t is s_{t+1}
+@pytest.mark.parametrize("lam", [0.5, 0.95, 1.0])
+def test_soft_gae_is_the_authors_gae_over_v_with_terminations_truncations_and_the_rollout_cut(lam):
+    r, v, vn, term, trunc, gamma = gae_case()
+    q, alp = np.random.default_rng(1).normal(size=(2, *r.shape))
     as_t = lambda x: torch.tensor(x, dtype=torch.float64)
-    for lam in (0.0, 0.5, 0.95, 1.0):
-        ours = ppo.soft_gae(as_t(q), as_t(alp), as_t(r), as_t(v), as_t(vn), as_t(term),
-                            as_t(np.maximum(term, trunc)), gamma, lam)
-        ref = reference_soft_advantages(q, alp, r, v, vn, term, trunc, gamma, lam)
-        np.testing.assert_allclose(ours.numpy(), ref, rtol=1e-12, atol=1e-12)
-    # the last step of env 1 continues nothing: at lam = 1 its advantage is the one-step soft TD error
-    ours = ppo.soft_gae(as_t(q), as_t(alp), as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, 1.0)
+    ours = ppo.soft_gae(as_t(q), as_t(alp), as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)),
+                        gamma, lam)
+    np.testing.assert_allclose(ours.numpy(), authors_soft_gae(alp, r, v, vn, term, trunc, gamma, lam), rtol=1e-12,
+                               atol=1e-12)
+    # the same as standard GAE on the soft reward r - alpha log pi, in return form; Q(s_t, a_t) plays no part
+    np.testing.assert_allclose(ours.numpy(), reference_gae(r - alp, v, vn, term, trunc, gamma, lam), rtol=1e-12,
+                               atol=1e-12)
+    other_q = ppo.soft_gae(as_t(q + 5.0), as_t(alp), as_t(r), as_t(v), as_t(vn), as_t(term),
+                           as_t(np.maximum(term, trunc)), gamma, lam)
+    assert torch.equal(other_q, ours)
+    # the last step of env 1 continues nothing: its advantage is the one-step soft TD error
     assert ours[-1, 1].item() == pytest.approx(r[-1, 1] - alp[-1, 1] + gamma * vn[-1, 1] - v[-1, 1])
 
 
@@ -170,6 +203,66 @@ def test_critic_targets_are_per_critic_soft_targets_and_min_target_takes_the_min
     assert torch.equal(independent[:, 1::2], rewards[1::2].expand(2, 4))  # terminations do not bootstrap
 
 
+def test_explained_variance_on_a_hand_made_batch():
+    target = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    assert ppo.explained_variance(target, target) == 1.0
+    assert ppo.explained_variance(torch.full((4,), 2.5), target) == pytest.approx(0.0)  # the mean explains nothing
+    # residuals [1, -1, 1, -1] (var 4/3) against Var(target) = 5/3
+    assert ppo.explained_variance(target - torch.tensor([1.0, -1.0, 1.0, -1.0]), target) == pytest.approx(1 - 4 / 5)
+    assert math.isnan(ppo.explained_variance(target, torch.ones(4)))
+
+
+def test_critic_minibatches_have_a_floor_drawn_with_replacement():
+    torch.manual_seed(0)
+    small = ppo.critic_minibatches(5000, 250, 100, "cpu")
+    assert small.shape == (100, 250) and 0 <= small.min() and small.max() < 5000
+    assert 4900 < len(small.unique()) < 5000  # with replacement: 25000 draws from 5000 leave e^-5 = 0.7% unseen
+    large = ppo.critic_minibatches(50_100, 250, 100, "cpu")
+    assert large.shape == (200, 250) and len(large.unique()) == 50_000  # one shuffled pass, the remainder dropped
+    assert ppo.critic_minibatches(5000, 250, 0, "cpu").shape == (20, 250)  # --min-critic-minibatches 0: no floor
+
+
+@pytest.mark.parametrize("flags, per_update", [([], [6, 8, 8]), (["--no-off-policy-critic"], [6, 6, 6]),
+                                               (["--min-critic-minibatches", "0"], [4, 8, 8])])
+def test_critic_steps_per_epoch_follow_the_floor(in_tmp, monkeypatch, flags, per_update):
+    """TINY: rollouts of 200, minibatches of 50, B of 400, 2 epochs; a floor of 6 minibatches beats 200 // 50 = 4."""
+    calls, critic_targets = [], ppo.critic_targets
+    monkeypatch.setattr(ppo, "critic_targets", lambda *a: calls.append(1) or critic_targets(*a))
+    out = run("--total-timesteps", "600", "--min-critic-minibatches", "6", *flags)
+    logged = [v for _, v in read_scalars(out.run_dir)["charts/critic_minibatches"]]
+    assert logged == per_update
+    assert len(calls) == 2 * sum(per_update)  # one target computation per critic minibatch
+
+
+@pytest.mark.parametrize("entropy_per_dim, alpha_moves", [(-0.3, "down"), (-0.8, "up")])
+def test_temperature_is_tuned_towards_minus_half_a_nat_per_action_dim(in_tmp, monkeypatch, entropy_per_dim,
+                                                                      alpha_moves):
+    """An actor whose entropy is pinned at entropy_per_dim nats of tanh(u) per dimension: alpha must fall above the
+    default target -0.5 * action_dim and rise below it (a target of -1.0 per dim would make both fall)."""
+    init = ppo.Actor.__init__
+
+    def pinned(self, *a, **kw):
+        init(self, *a, **kw)
+        last, act_dim = self.net[-1], self.action_scale.numel()
+        with torch.no_grad():  # mean 0 and a small std: tanh(u) ~ u, entropy ~ 0.5 log(2 pi e) + log std per dim
+            last.weight.zero_()
+            last.bias[..., act_dim:] = entropy_per_dim - 0.5 * math.log(2 * math.pi * math.e)
+    monkeypatch.setattr(ppo.Actor, "__init__", pinned)
+    out = run("--total-timesteps", "200", "--learning-rate", "1e-5")
+    entropy = read_scalars(out.run_dir)["losses/entropy"][0][1]
+    assert entropy == pytest.approx(3 * entropy_per_dim, abs=0.15)  # Hopper: 3 action dims
+    assert (out.log_alpha.item() < 0) == (alpha_moves == "down")
+
+
+def test_explained_variance_is_logged_and_rises_as_the_critics_fit(in_tmp):
+    out = ppo.main(["--env-id", "InvertedPendulum-v5", "--num-steps", "1000", "--minibatch-size", "100",
+                    "--buffer-size", "10000", "--total-timesteps", "5000", "--eval-every", "5000",
+                    "--eval-episodes", "1", "--no-progress-bar", "--no-cuda"])
+    ev = [v for _, v in read_scalars(out.run_dir)["losses/explained_variance"]]
+    assert len(ev) == 5 and all(v <= 1.0 for v in ev)
+    assert max(ev[2:]) > 0.5 and max(ev[2:]) > ev[0]
+
+
 def test_replay_buffer_is_fifo():
     buffer = ppo.ReplayBuffer(5, 1, 1, "cpu")
     for start in (0, 3, 6):
@@ -203,7 +296,8 @@ def test_every_ablation_runs_and_logs(in_tmp, monkeypatch, env_id, name):
     monkeypatch.setattr(ppo, "critic_targets", lambda *a: seen["min_target"].add(a[-1]) or critic_targets(*a))
     monkeypatch.setattr(ppo, "make_vector_env", lambda *a: seen["num_envs"].add(a[-1]) or make_vector_env(*a))
     out = run("--env-id", env_id, "--total-timesteps", "600", *ABLATIONS[name])
-    assert seen == {"lam": {0.0 if name == "no-gae" else 0.5}, "min_target": {name == "min-target"},
+    # lam 1.0: the soft return of losses/explained_variance
+    assert seen == {"lam": {0.0 if name == "no-gae" else 0.5, 1.0}, "min_target": {name == "min-target"},
                     "num_envs": {2 if name == "two-envs" else 1}}
     scalars = read_scalars(out.run_dir)
     assert LOSS_KEYS <= set(scalars)
@@ -236,7 +330,7 @@ def test_unbounded_actor_is_a_plain_gaussian_clipped_only_into_the_env():
     space = box([-2, -2], [2, 2])
     actor = ppo.Actor(3, space, 16, layer_norm=True, bounded=False)
     mean, log_std, u = torch.zeros(4, 2), torch.zeros(4, 2), torch.tensor([[3.0, -0.5]] * 4)
-    expected = Normal(mean, log_std.exp()).log_prob(u).sum(-1) - 2 * math.log(2.0)
+    expected = Normal(mean, log_std.exp()).log_prob(u).sum(-1)  # the density of x = u, in the policy's units
     torch.testing.assert_close(actor.log_prob(mean, log_std, u), expected)
     assert torch.equal(actor.squash(u), u)
     assert actor.env_action(u)[0].tolist() == [2.0, -1.0]  # 2*3 clipped to the bound, 2*(-0.5) kept

@@ -215,6 +215,19 @@ def test_fast_update_gives_the_same_weights_as_the_plain_cleanrl_update():
     assert set(out) == {"qf_a_values", "qf_losses"}  # the last step (odd) updated the critics only
 
 
+@pytest.mark.parametrize("scale, alpha_moves", [(50.0, "down"), (-50.0, "up")])
+def test_target_entropy_scale_sets_where_the_temperature_goes(scale, alpha_moves):
+    """--target-entropy-scale s tunes alpha towards -s * action_dim: far below the policy's entropy alpha falls,
+    far above it alpha rises (CleanRL's default s = 1.0 gives -2 nats here)."""
+    args = sac.Args(hidden_size=32, target_entropy_scale=scale)
+    torch.manual_seed(0)
+    learner = sac.make_learner(5, box([-2.0] * 2, [2.0] * 2), args, torch.device("cpu"))
+    assert learner.target_entropy == -scale * 2
+    torch.manual_seed(1)
+    sac.update(learner, random_batch(), True, True, args)
+    assert (learner.log_alpha.item() < 0) == (alpha_moves == "down") and learner.log_alpha.item() != 0
+
+
 def test_delayed_policy_updates_count_as_cleanrl(in_tmp):
     # updates at global steps 101..299 (199 critic steps); at the 99 even ones (102..298), 2 actor and 2 alpha steps each
     out = run()
