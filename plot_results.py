@@ -8,10 +8,17 @@
 #         binned, rolling-mean-smoothed curves) and `<name>.md` (final returns per exp and env, and an aggregate
 #         over envs: IQM of min-max-normalised final returns with a stratified-bootstrap 95% CI, as rliable does),
 #         into `--out-dir` (default: DIR itself). <name> is DIR's name, or the sweep's for a sweep's `runs/`.
+#         With LABEL=DIR arguments (and --name NAME) instead: ONE `NAME.png` and `NAME.md` (default: into the current
+#         directory) comparing the sweeps, each sweep's exp shown as LABEL, or as LABEL/exp where it has several (after
+#         the `.done` filter, which reads each sweep's own `logs/`). An argument is split at its first `=` unless it is
+#         an existing path (`./a=b` is the folder `a=b`; `lab=a=b` labels it); plain DIRs and LABEL=DIR do not mix;
+#         labels and NAME are letters, digits and . _ + - (no `__`).
 # Usage:  python plot_results.py                                   # ./runs -> runs/runs.{png,md}
 #         python plot_results.py results/benchmark/mujoco results/benchmark/dog --out-dir figures
+#         python plot_results.py v1=results/benchmark/mujoco v2=results/benchmark/mujoco2 --name v1_vs_v2 --out-dir figs
 #         python plot_results.py runs --key eval/episodic_return --window 1 --bin-size 10000
 import math
+import re
 import sys
 import textwrap
 from dataclasses import dataclass, field
@@ -29,9 +36,9 @@ import tyro  # noqa: E402
 
 @dataclass
 class Args:
-    dirs: tyro.conf.Positional[Annotated[List[str], tyro.conf.arg(metavar="[DIR ...]")]] = field(
+    dirs: tyro.conf.Positional[Annotated[List[str], tyro.conf.arg(metavar="[DIR ... | LABEL=DIR ...]")]] = field(
         default_factory=lambda: ["runs"])
-    """sweep directories (with a `runs/` inside) or directories of run folders; one figure and one table each"""
+    """sweep dirs (with a `runs/`) or dirs of run folders, a figure and table each; or LABEL=DIR ...: one for all"""
     key: str = "eval/episodic_return"
     """the tensorboard scalar to plot and tabulate"""
     window: int = 5
@@ -41,7 +48,9 @@ class Args:
     band: Literal["se", "std"] = "se"
     """the shaded band: standard error over seeds, or their standard deviation (the paper's Figs. 4-5 captions)"""
     out_dir: Optional[str] = None
-    """where the figures and tables go (default: each DIR itself)"""
+    """where the figures and tables go (default: each DIR itself; with LABEL=DIR, the current directory)"""
+    name: Optional[str] = None
+    """with LABEL=DIR arguments (and only then, required): the combined outputs' name, NAME.png and NAME.md"""
     resamples: int = 10000
     """the number of bootstrap resamples of the aggregate's 95% confidence interval"""
     seed: int = 0
@@ -148,6 +157,15 @@ def finished_only(runs: Dict[Tuple[str, str, int], Run], logs: Path) -> Dict[Tup
         warn(f"left out {len(left)} unfinished run(s), with no .done in {logs} (--include-unfinished keeps them): "
              + ", ".join(f"{env} {exp} seed {seed}" for env, exp, seed in left))
     return kept
+
+
+def relabel(runs: Dict[Tuple[str, str, int], Run], label: str) -> Dict[Tuple[str, str, int], Run]:
+    """A sweep's runs under its LABEL=DIR label: every exp becomes LABEL where the runs have one exp (over all
+    envs), and LABEL/exp where they have several."""
+    several = len({exp for _, exp, _ in runs}) > 1
+    shown = {exp: f"{label}/{exp}" if several else label for _, exp, _ in runs}
+    return {(env, shown[exp], seed): run._replace(name=run.name._replace(exp=shown[exp]))
+            for (env, exp, seed), run in runs.items()}
 
 
 # ---------------------------------------------------------------- maths
@@ -346,6 +364,9 @@ def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_
 
 
 # ---------------------------------------------------------------- main
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")  # a file name and a run-name part (with no `__`)
+
+
 def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is read."""
     problems = [
@@ -359,36 +380,83 @@ def check_args(args: Args) -> None:
             raise SystemExit(f"error: {message}")
 
 
+def check_name(what: str, name: str) -> None:
+    if not SAFE_NAME.fullmatch(name) or "__" in name:
+        raise SystemExit(f"error: {what} {name!r} must be non-empty letters, digits and . _ + - (starting with a "
+                         f"letter or digit, no `__`)")
+
+
+def split_label(given: str) -> Optional[Tuple[str, str]]:
+    """`LABEL=DIR` -> (LABEL, DIR), split at the first `=`; None for a plain DIR: one without `=`, or an existing
+    path (`./a=b` is the folder `a=b` where it exists; `lab=a=b` labels it)."""
+    return None if "=" not in given or Path(given).exists() else tuple(given.split("=", 1))
+
+
+def labelled_dirs(args: Args) -> Optional[List[Tuple[str, str]]]:
+    """[(LABEL, DIR)] of LABEL=DIR arguments, or None for plain DIRs. Refuses, with one line, a mix of the two,
+    --name with plain DIRs or LABEL=DIR without it, and a label or NAME that is empty, repeated, or not SAFE_NAME."""
+    split = [split_label(given) for given in args.dirs]
+    if all(s is None for s in split):
+        if args.name is not None:
+            raise SystemExit("error: --name names the combined outputs of LABEL=DIR arguments; plain DIRs are named "
+                             "after themselves")
+        return None
+    if any(s is None for s in split):
+        raise SystemExit("error: give either plain DIRs or LABEL=DIR arguments, not both (a plain DIR: "
+                         + ", ".join(g for g, s in zip(args.dirs, split) if s is None) + ")")
+    if args.name is None:
+        raise SystemExit("error: LABEL=DIR arguments need --name NAME for their combined figure and table")
+    check_name("--name", args.name)
+    for label, _ in split:
+        check_name("label", label)
+        if [s[0] for s in split].count(label) > 1:
+            raise SystemExit(f"error: label {label!r} is given more than once")
+    return split
+
+
+def read_sweep(run_root: Path, args: Args) -> Dict[Tuple[str, str, int], Run]:
+    """The runs of one DIR with --key; in a benchmark.sh sweep, only those its own `logs/` marks as finished (unless
+    --include-unfinished). Refuses, with one line, a DIR left with none."""
+    runs = load_runs(run_root, args.key)
+    logs = run_root.parent / "logs"
+    if run_root.name == "runs" and logs.is_dir() and not args.include_unfinished:
+        runs = finished_only(runs, logs)
+    if not runs:
+        raise SystemExit(f"error: no runs with {args.key!r} in {run_root}"
+                         + ("" if args.include_unfinished else " (unfinished runs of a sweep need --include-unfinished)"))
+    return runs
+
+
+def write_outputs(runs, name: str, out: Path, args: Args) -> List[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    table = out / f"{name}.md"
+    write_table(table, name, runs, args.key, args.resamples, args.seed)
+    fig = plot(name, runs, args.bin_size, args.window, args.key, args.band)
+    figure = out / f"{name}.png"
+    fig.savefig(figure, dpi=120)
+    plt.close(fig)
+    for p in (figure, table):
+        print(p)
+    return [figure, table]
+
+
 def main(argv=None) -> List[Path]:
     args = tyro.cli(Args, args=argv)
     check_args(args)
+    labelled = labelled_dirs(args)
     targets = []  # every DIR is checked and read before anything is written
-    for given in args.dirs:
+    if labelled is not None:
+        combined = {}
+        for label, given in labelled:
+            combined.update(relabel(read_sweep(resolve_dir(given)[0], args), label))
+        targets.append((combined, args.name, Path(args.out_dir or ".")))
+    for given in args.dirs if labelled is None else []:
         run_root, name = resolve_dir(given)
         out = Path(args.out_dir) if args.out_dir else Path(given)
         if any(out.resolve() == o.resolve() and name == n for _, n, o in targets):
             raise SystemExit(f"error: two DIRs named {name!r} would write the same {out / name}.png")
-        runs = load_runs(run_root, args.key)
-        logs = run_root.parent / "logs"
-        if run_root.name == "runs" and logs.is_dir() and not args.include_unfinished:
-            runs = finished_only(runs, logs)
-        if not runs:
-            raise SystemExit(f"error: no runs with {args.key!r} in {run_root}"
-                             + ("" if args.include_unfinished else " (unfinished runs of a sweep need --include-unfinished)"))
-        targets.append((runs, name, out))
-    written = []
-    for runs, name, out in targets:
-        out.mkdir(parents=True, exist_ok=True)
-        table = out / f"{name}.md"
-        write_table(table, name, runs, args.key, args.resamples, args.seed)
-        fig = plot(name, runs, args.bin_size, args.window, args.key, args.band)
-        figure = out / f"{name}.png"
-        fig.savefig(figure, dpi=120)
-        plt.close(fig)
-        for p in (figure, table):
-            print(p)
-        written += [figure, table]
-    return written
+        targets.append((read_sweep(run_root, args), name, out))
+    return [path for runs, name, out in targets for path in write_outputs(runs, name, out, args)]
 
 
 if __name__ == "__main__":

@@ -1,10 +1,12 @@
 """Tests of plot_results.py: run-name parsing, binning and smoothing, the curve statistics, the final-return and
-aggregate (IQM, stratified bootstrap) tables, the figure, duplicate and unparsable run folders, and the CLI's
-one-line errors -- on synthetic tensorboard event files with hand-computable values. Seeded; a few seconds."""
+aggregate (IQM, stratified bootstrap) tables, the figure, duplicate and unparsable run folders, LABEL=DIR comparisons
+of several sweeps, and the CLI's one-line errors -- on synthetic tensorboard event files with hand-computable values.
+Seeded; a few seconds."""
 import math
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -294,12 +296,144 @@ def test_main_default_out_dir_is_the_dir(sweep, tmp_path, capsys):
     assert "5.0 ± 0.0 (1)" in (runs / "runs.md").read_text() and "n/a" in (runs / "runs.md").read_text()
 
 
+# ---------------------------------------------------------------- LABEL=DIR: several sweeps in one figure and table
+OFFSET = {"v1": 0.0, "v2": 1.0}  # v2's returns are v1's + the env's scale
+
+
+@pytest.fixture(scope="module")
+def versions(tmp_path_factory):
+    """Two benchmark.sh-shaped sweeps `v1/` and `v2/` (two versions of one script) whose runs all log as exp
+    ppo_plus: 2 envs x 3 seeds, all finished."""
+    root = tmp_path_factory.mktemp("versions")
+    for version, offset in OFFSET.items():
+        for env in ENVS:
+            (root / version / "logs" / "ppo_plus").mkdir(parents=True, exist_ok=True)
+            for seed in SEEDS:
+                write_run(root / version / "runs", f"{env}__ppo_plus__{seed}__{1765700000 + seed}", PLUS_STEPS,
+                          [value(env, "ppo_plus", seed, k) + offset * SCALE[env] for k in range(1, 6)])
+                (root / version / "logs" / "ppo_plus" / f"{env}__{seed}.done").write_text("cmd\n")
+    return root
+
+
+LABELS = ("m/ppo", "m/ppo_plus", "v1", "v2")  # the sweep `m` has two exps, v1 and v2 one each; sorted
+
+
+def labelled_finals(env, label):
+    if label.startswith("m/"):
+        return expected_finals(env, label[2:])
+    return expected_finals(env, "ppo_plus") + OFFSET[label] * SCALE[env]
+
+
+@pytest.fixture(scope="module")
+def compared(sweep, versions, tmp_path_factory):
+    """main() on v1=, v2= and m= (the 2-exp `mujoco` sweep) with --name cmp; -> (out dir, written, the figure)."""
+    out = tmp_path_factory.mktemp("compared")
+    figures, plot = [], pr.plot
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pr, "plot", lambda *a, **k: figures.append(plot(*a, **k)) or figures[-1])
+        written = pr.main([f"v1={versions / 'v1'}", f"v2={versions / 'v2' / 'runs'}", f"m={sweep}", "--name", "cmp",
+                           "--out-dir", str(out), "--resamples", "2000"])
+    assert len(figures) == 1
+    return out, written, figures[0]
+
+
+def test_labelled_sweeps_share_one_table(compared):
+    out, written, _ = compared
+    assert written == [out / "cmp.png", out / "cmp.md"] and sorted(p.name for p in out.iterdir()) == ["cmp.md", "cmp.png"]
+    text = (out / "cmp.md").read_text()
+    assert text.startswith("# cmp: final")
+    cells = table_cells(text, "| exp | Hopper-v5 | dm_control_dog-run-v0 |")
+    assert sorted({row for row, _ in cells}) == list(LABELS)
+    # by hand: Hopper v1 finals 260, 270, 280 -> 270.0; v2 = v1 + 100 -> 370.0; dog v2 26 + 10, ... -> 37.0
+    assert cells[("v1", "Hopper-v5")] == "270.0 ± 5.8 (3)" and cells[("v2", "Hopper-v5")] == "370.0 ± 5.8 (3)"
+    assert cells[("v2", "dm_control_dog-run-v0")] == "37.0 ± 0.6 (3)"
+    for env in ENVS:
+        for label in LABELS:
+            x = labelled_finals(env, label)
+            assert cells[(label, env)] == f"{x.mean():.1f} ± {x.std(ddof=1) / math.sqrt(3):.1f} (3)"
+    # the aggregate normalises each env over the final returns of all four configurations of the three sweeps
+    agg = table_cells(text, "| exp | IQM |")
+    assert sorted({row for row, _ in agg}) == list(LABELS)
+    for label in LABELS:
+        scores = []
+        for env in ENVS:
+            pooled = np.concatenate([labelled_finals(env, other) for other in LABELS])
+            scores.append((labelled_finals(env, label) - pooled.min()) / (pooled.max() - pooled.min()))
+        scores = np.concatenate(scores)
+        assert float(agg[(label, "IQM")]) == pytest.approx(scipy.stats.trim_mean(scores, 0.25), abs=5e-4)
+        assert float(agg[(label, "mean")]) == pytest.approx(scores.mean(), abs=5e-4)
+        assert agg[(label, "envs")] == "2" and agg[(label, "runs")] == "6"
+    assert float(agg[("v2", "IQM")]) > float(agg[("v1", "IQM")])
+
+
+def test_labelled_sweeps_share_one_figure(compared):
+    out, _, fig = compared
+    with open(out / "cmp.png", "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    assert [ax.get_title() for ax in fig.axes] == sorted(ENVS)
+    assert fig._suptitle.get_text().startswith("cmp:") and "v1 3, v2 3" in fig._suptitle.get_text()
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == list(LABELS)
+    for ax, env in zip(fig.axes, sorted(ENVS)):
+        assert [line.get_label() for line in ax.lines] == list(LABELS)
+        s = SCALE[env]
+        for line, label in zip(ax.lines, LABELS):
+            # the running mean (window 5) of each seed's values, then the mean over the seeds
+            exp = label[2:] if label.startswith("m/") else "ppo_plus"
+            expected = (s * np.cumsum(SHAPE) / np.arange(1, 6) + s / 10 * np.mean(SEEDS)
+                        + (s / 2 if exp == "ppo_plus" else 0.0) + OFFSET.get(label, 0.0) * s)
+            np.testing.assert_array_equal(line.get_xdata(), PLUS_STEPS)
+            np.testing.assert_allclose(line.get_ydata(), expected, rtol=1e-6)
+    assert len({line.get_color() for line in fig.axes[0].lines}) == len(LABELS)
+
+
+def test_labelled_sweeps_filter_unfinished_runs_by_their_own_logs(tmp_path, capsys):
+    for version, finished in (("p1", (1, 2)), ("p2", (1,))):  # p2's seed 2 has no .done in p2/logs (p1's has one)
+        (tmp_path / version / "logs" / "ppo").mkdir(parents=True)
+        for seed in (1, 2):
+            write_run(tmp_path / version / "runs", f"Hopper-v5__ppo__{seed}__1", PLUS_STEPS,
+                      [10.0 * seed + (100.0 if version == "p2" else 0.0)] * 5)
+        for seed in finished:
+            (tmp_path / version / "logs" / "ppo" / f"Hopper-v5__{seed}.done").write_text("cmd\n")
+    argv = [f"a={tmp_path / 'p1'}", f"b={tmp_path / 'p2'}", "--name", "c", "--out-dir", str(tmp_path),
+            "--resamples", "100"]
+    pr.main(argv)
+    left = [line for line in capsys.readouterr().err.splitlines() if "unfinished" in line]
+    assert len(left) == 1 and "left out 1 unfinished run(s)" in left[0] and str(tmp_path / "p2" / "logs") in left[0]
+    text = (tmp_path / "c.md").read_text()
+    assert "| a | 15.0 ± 5.0 (2) |" in text and "| b | 110.0 ± 0.0 (1) |" in text
+    pr.main(argv + ["--include-unfinished"])
+    text = (tmp_path / "c.md").read_text()
+    assert "| a | 15.0 ± 5.0 (2) |" in text and "| b | 115.0 ± 5.0 (2) |" in text
+
+
+def test_a_dir_with_an_equals_sign(tmp_path, monkeypatch, capsys):
+    """An existing path is a plain DIR, `=` or not; LABEL=DIR splits at the first `=`; the combined outputs go to
+    the current directory by default."""
+    write_run(tmp_path / "lam=0.9", "Hopper-v5__ppo__1__1", PLUS_STEPS, [1.0, 2.0, 3.0, 4.0, 5.0])
+    monkeypatch.chdir(tmp_path)
+    assert pr.main(["lam=0.9", "--resamples", "100"]) == [Path("lam=0.9/lam=0.9.png"), Path("lam=0.9/lam=0.9.md")]
+    assert "| ppo | 5.0 ± 0.0 (1) |" in (tmp_path / "lam=0.9" / "lam=0.9.md").read_text()
+    assert pr.main(["x=lam=0.9", "--name", "eq", "--resamples", "100"]) == [Path("eq.png"), Path("eq.md")]
+    assert "| x | 5.0 ± 0.0 (1) |" in (tmp_path / "eq.md").read_text()
+
+
 # ---------------------------------------------------------------- CLI errors
 @pytest.mark.parametrize("flags, message", [
     (["{tmp}/nope"], "does not exist"),
     (["{tmp}"], "no runs with 'eval/episodic_return'"),
     (["{tmp}", "--window", "0"], "--window"),
     (["{tmp}", "--bin-size", "0"], "--bin-size"),
+    (["{tmp}", "a={tmp}", "--name", "x", "--out-dir", "{tmp}"], "not both"),
+    (["a={tmp}", "--out-dir", "{tmp}"], "need --name NAME"),
+    (["{tmp}", "--name", "x"], "--name names the combined outputs of LABEL=DIR"),
+    (["a={tmp}", "b={tmp}", "a={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a' is given more than once"),
+    (["={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label '' must be"),
+    (["a/b={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a/b' must be"),
+    (["a__b={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a__b' must be"),
+    (["a b={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a b' must be"),
+    (["a={tmp}", "--name", "../x", "--out-dir", "{tmp}"], "--name '../x' must be"),
+    (["a={tmp}/nope", "--name", "x", "--out-dir", "{tmp}"], "nope does not exist"),
+    (["a={tmp}", "--name", "x", "--out-dir", "{tmp}"], "no runs with 'eval/episodic_return'"),
 ])
 def test_one_line_errors(tmp_path, flags, message):
     write_run(tmp_path, "Hopper-v5__ppo__1__1", PLUS_STEPS, np.ones(5), key="charts/episodic_return")
