@@ -49,7 +49,7 @@ class Args:
     # Algorithm specific arguments (defaults: CleanRL's PPO; --config ours: the paper's "PPO (ours)", Table 2)
     config: Literal["cleanrl", "ours"] = "cleanrl"
     """preset of defaults; `ours` sets --hidden-size 256 --layer-norm --num-steps 5000 --minibatch-size 250
-    (Table 2) and leaves everything else as CleanRL's; flags given explicitly override the preset"""
+    (Table 2) and --update-epochs 20 (the authors' launcher), everything else as CleanRL's; explicit flags win"""
     env_id: str = "Hopper-v5"
     """the id of the environment (MuJoCo-v5, or DM-Control as `dm_control/dog-stand-v0`)"""
     total_timesteps: int = 1000000
@@ -71,7 +71,7 @@ class Args:
     minibatch_size: Optional[int] = None
     """the minibatch size (default --num-steps / --num-minibatches; ours: 250)"""
     update_epochs: int = 10
-    """the K epochs to update the policy"""
+    """the K epochs to update the policy (ours: 20, the authors' launcher; Table 2 gives none)"""
     norm_obs: bool = True
     """observation normalisation by running mean/std, clipped to +-10 (Table 1; --no-norm-obs: Figure 1)"""
     norm_reward: bool = True
@@ -102,7 +102,9 @@ class Args:
 
 CONFIGS = {
     "cleanrl": dict(num_minibatches=32),
-    "ours": dict(hidden_size=256, layer_norm=True, num_steps=5000, minibatch_size=250),  # Table 2, "PPO (ours)"
+    # Table 2's "PPO (ours)"; update_epochs from its launcher (supersac run_experiments.py at 8f3bff1d, "ppo_ours"),
+    # whose num_minibatches 32 (minibatches of 156) is not taken: Table 2 says 250
+    "ours": dict(hidden_size=256, layer_norm=True, num_steps=5000, minibatch_size=250, update_epochs=20),
 }
 MINIBATCH_FIELDS = ("num_minibatches", "minibatch_size")
 

@@ -1,13 +1,15 @@
 # TRPO for continuous control: the trust-region baseline of "Revisiting Proximal Policy Optimization" (§2.3, eqs. 3-4),
-# after Schulman et al. 2015 and sb3-contrib's TRPO (sb3_contrib/trpo/trpo.py) with rl-baselines3-zoo's MuJoCo settings.
+# after Schulman et al. 2015 and sb3-contrib's TRPO (sb3_contrib/trpo/trpo.py) with rl-baselines3-zoo's MuJoCo settings;
+# --config paper is the paper's TRPO: CleanRL PR 435's trpo_continuous_action.py (commit 9bb4216f) with the values of the
+# authors' launcher (kallel-mahdi/supersac run_experiments.py, commit 8f3bff1d), its line-search bug fixed (see CONFIGS).
 # CleanRL-style single file: it shares no code with the other scripts. Usage, flags and what is logged: README.md.
 import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from types import SimpleNamespace
-from typing import Callable, Optional
+from typing import Callable, Literal, Optional
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for --capture-video
 
@@ -48,15 +50,18 @@ class Args:
     progress_bar: bool = True
     """whether to show a progress bar with step, SPS and the last return; without it, one line per evaluation"""
 
-    # Algorithm specific arguments (defaults: rl-baselines3-zoo's trpo.yml for MuJoCo, except where noted)
+    # Algorithm specific arguments (defaults: rl-baselines3-zoo's trpo.yml for MuJoCo, except where noted;
+    # paper: --config paper, CleanRL PR 435 with the authors' launcher, see CONFIGS)
+    config: Literal["zoo", "paper"] = "zoo"
+    """preset of defaults: `zoo` (sb3-zoo) or `paper` (CleanRL PR 435 + the authors' launcher); explicit flags win"""
     env_id: str = "Hopper-v5"
     """the id of the environment (MuJoCo-v5, or DM-Control as `dm_control/dog-stand-v0`)"""
     total_timesteps: int = 1000000
     """total timesteps of the experiments"""
     num_envs: int = 2
-    """the number of parallel game environments (zoo: n_envs 2)"""
+    """the number of parallel game environments (zoo: n_envs 2; paper: 1, the PR's default)"""
     num_steps: int = 2048
-    """env steps per update, summed over all envs (zoo: n_steps 1024 per env x 2 envs)"""
+    """env steps per update, summed over all envs (zoo: n_steps 1024 per env x 2 envs; paper: 5120, the launcher's)"""
     gamma: float = 0.99
     """the discount factor gamma (also the discount of the reward normaliser's return)"""
     gae_lambda: float = 0.95
@@ -66,17 +71,27 @@ class Args:
     cg_damping: float = 0.1
     """damping added to the Fisher-vector products: CG solves (F + damping I) x = g"""
     cg_iters: int = 15
-    """conjugate-gradient iterations for x ~ F^-1 g (the issue fixes 15; zoo: cg_max_steps 25)"""
+    """conjugate-gradient iterations for x ~ F^-1 g (the issue fixes 15; zoo: cg_max_steps 25; paper: 10, PR L360)"""
     line_search_steps: int = 10
     """the most backtracking steps of the line search (sb3: line_search_max_iter 10)"""
     line_search_shrink: float = 0.8
-    """the factor by which each backtracking step shrinks the step (sb3: line_search_shrinking_factor 0.8)"""
+    """the factor by which each backtracking step shrinks the step (sb3: line_search_shrinking_factor 0.8; paper: 0.5)"""
     learning_rate: float = 1e-3
-    """the Adam learning rate of the value network (zoo: 1e-3; Adam's eps is torch's 1e-8, sb3's policy uses 1e-5)"""
+    """the Adam learning rate of the value network (zoo: 1e-3; paper: 3e-4, the launcher's)"""
+    anneal_lr: bool = False
+    """anneal the value network's learning rate linearly to 0 over the run (paper: on, PR L263-266)"""
+    adam_eps: float = 1e-8
+    """the eps of the value network's Adam (zoo: torch's 1e-8, sb3's policy uses 1e-5; paper: 1e-5, PR L242)"""
+    max_grad_norm: Optional[float] = None
+    """clip the value network's gradient norm, that of 0.5 MSE as in the PR (paper: 0.5, PR L352); None: no clipping"""
     vf_epochs: int = 20
-    """epochs of value-network minibatch updates per rollout (zoo: n_critic_updates 20)"""
+    """epochs of value-network minibatch updates per rollout (zoo: n_critic_updates 20; paper: update_epochs 10)"""
     minibatch_size: int = 128
-    """the minibatch size of the value-network updates (zoo: batch_size 128); the policy step uses the whole rollout"""
+    """the minibatch size of the value (and --policy-per-minibatch) updates (zoo: 128; paper: 5120 / 32 = 160)"""
+    policy_per_minibatch: bool = False
+    """a trust-region step on each value minibatch after its Adam step (paper: the PR's loop); off: one per rollout"""
+    kl_early_stop: bool = False
+    """with --policy-per-minibatch: stop the epochs once an epoch's last approx KL > --target-kl (paper: on, PR L388)"""
     hidden_size: int = 64
     """the width of the two tanh hidden layers of the actor and of the critic (sb3 default net_arch 64, 64)"""
     log_std_init: float = 0.0
@@ -90,11 +105,44 @@ class Args:
     clip_reward: float = 10.0
     """the bound on scaled rewards (VecNormalize's clip_reward)"""
     norm_adv: bool = True
-    """normalise the advantages to zero mean and unit std before the policy step (sb3 default)"""
+    """advantages to zero mean and unit std, over the rollout (sb3) or, with --policy-per-minibatch, per minibatch (PR)"""
     eval_every: int = 20000
     """evaluate the deterministic policy every this many env steps"""
     eval_episodes: int = 10
     """the number of evaluation episodes"""
+
+
+# What --config paper takes from CleanRL PR 435 (cleanrl/trpo_continuous_action.py at 9bb4216f, "PR Lnnn" below) and
+# the authors' launcher (supersac run_experiments.py at 8f3bff1d: num_steps 5120, gae_lambda 0.95, target_kl 0.01,
+# learning_rate 3e-4, anneal_lr, update_epochs 10, num_minibatches 32, max_grad_norm 0.5, norm_adv). Each update of the
+# PR (L326-390): for up to 10 epochs of 32 shuffled minibatches of 160, one Adam step of the value network on
+# 0.5 MSE (gradient clipped to 0.5) and then one trust-region step (eqs. 3-4) of the policy on the same minibatch, its
+# advantages normalised per minibatch; the epochs stop once the approx KL of an epoch's last minibatch, measured
+# against the rollout policy before its step, exceeds target_kl. The PR's trust-region step: CG 10 iterations
+# (L360) on F + 0.1 I (L103, L117), full step sqrt(2 delta / x^T (F + 0.1 I) x) x (L361), up to 10 halvings (L369, L381)
+# until KL < delta and the surrogate improves (L379), else the parameters are restored (L382-384).
+# Not taken: the launcher's clip_vloss and vf_coef are no-ops there (parsed at L63, L65, never read: the value loss is
+# always the plain 0.5 MSE with its own optimizer), clip_coef only feeds the logged clipfrac (L341, L404), and the
+# expected improvement (L367, L377) is computed but never checked (no Armijo test). The PR's line search (L375) compares
+# (advantages[mb_inds] * ratio).mean() with the [num_steps, num_envs] = [N, 1] advantages before flattening and ratio
+# of shape [N]: a [N, N] outer product whose mean is mean(A) mean(ratio), of the unnormalised advantages, against a
+# surrogate of normalised ones (L356). Here the line search's surrogate is eq. 3 per sample with the advantages of the
+# gradient (trpo_step). The PR's KL of the line search is KL(pi_old || pi_new) (L378); here it is eq. 4's
+# KL(pi_new || pi_old) (equal to second order). Everything else (gamma 0.99, 64-64 tanh networks, log-std 0,
+# observation and reward normalisation clipped at 10, damping 0.1, 10 line-search steps) is the same in both configs.
+CONFIGS = {
+    "zoo": {},
+    "paper": dict(num_envs=1, num_steps=5120, minibatch_size=160, vf_epochs=10, learning_rate=3e-4, anneal_lr=True,
+                  adam_eps=1e-5, max_grad_norm=0.5, cg_iters=10, line_search_shrink=0.5, policy_per_minibatch=True,
+                  kl_early_stop=True),
+}
+
+
+def parse_args(argv=None) -> Args:
+    """tyro twice: the first pass reads --config, the second parses on top of the preset so explicit flags win."""
+    first = tyro.cli(Args, args=argv)
+    preset = CONFIGS[first.config]
+    return tyro.cli(Args, args=argv, default=replace(first, **preset)) if preset else first
 
 
 def check_args(args: Args) -> None:
@@ -103,6 +151,11 @@ def check_args(args: Args) -> None:
         (args.num_envs < 1 or args.minibatch_size < 1 or args.num_steps < 1,
          "--num-envs, --minibatch-size and --num-steps must be positive"),
         (args.norm_adv and args.num_steps < 2, "--norm-adv needs --num-steps 2 or more (the std of one sample)"),
+        (args.norm_adv and args.policy_per_minibatch and args.minibatch_size < 2,
+         "--norm-adv with --policy-per-minibatch needs --minibatch-size 2 or more (the std of one sample)"),
+        (args.kl_early_stop and not args.policy_per_minibatch, "--kl-early-stop needs --policy-per-minibatch"),
+        (not (args.learning_rate > 0 and args.adam_eps > 0), "--learning-rate and --adam-eps must be positive"),
+        (args.max_grad_norm is not None and not args.max_grad_norm > 0, "--max-grad-norm must be positive"),
         (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
         (args.num_steps % max(args.num_envs, 1) != 0, "--num-steps must be divisible by --num-envs"),
         (args.num_steps % max(args.minibatch_size, 1) != 0,
@@ -325,18 +378,27 @@ def trpo_step(actor: Actor, obs, u, oldlogp, advantages, max_kl: float, damping:
     lies below delta, the true KL can lie on either side), then backtracking by line_search_shrink: the first
     step with mean KL <= delta and surrogate improvement > 0 is kept; if none is, the parameters are restored
     bit for bit. Returns kl and improvement of the kept step (0 when rejected), steps tried, accepted, the surrogate
-    before the step and full_step_kl, the KL of the untruncated step (delta where damping is 0 and the quadratic model
-    is exact)."""
+    before the step, full_step_kl, the KL of the untruncated step (delta where damping is 0 and the quadratic model
+    is exact), and approx_kl, CleanRL's estimate E[(r - 1) - log r] of KL(pi_oldlogp || pi) before the step.
+    advantages, oldlogp and u's rows must match one for one: an [N, 1] advantage would broadcast into an [N, N]
+    surrogate, the PR's line-search bug (see CONFIGS)."""
+    if advantages.shape != oldlogp.shape:
+        raise ValueError(f"advantages of shape {tuple(advantages.shape)} for log-probs of shape {tuple(oldlogp.shape)}")
     params = list(actor.parameters())
     with torch.no_grad():
         old_mean, old_log_std = actor(obs)
     mean, log_std = actor(obs)
-    objective = surrogate(gaussian_log_prob(mean, log_std, u), oldlogp, advantages)
+    newlogp = gaussian_log_prob(mean, log_std, u)
+    objective = surrogate(newlogp, oldlogp, advantages)
     g = flat_grad(objective, params)
     Fvp = fisher_vector_product(actor, obs, damping)
     x = conjugate_gradient(Fvp, g, cg_iters)
     xFx = (x @ Fvp(x)).item()
-    info = dict(kl=0.0, improvement=0.0, steps=0, accepted=False, objective=objective.item(), full_step_kl=0.0)
+    with torch.no_grad():
+        logratio = newlogp - oldlogp
+        approx_kl = (logratio.exp() - 1 - logratio).mean().item()
+    info = dict(kl=0.0, improvement=0.0, steps=0, accepted=False, objective=objective.item(), full_step_kl=0.0,
+                approx_kl=approx_kl)
     if not (math.isfinite(xFx) and xFx > 0):  # g = 0 (e.g. all advantages 0): no direction to step in
         return info
     full_step = math.sqrt(2 * max_kl / xFx) * x
@@ -380,10 +442,17 @@ def gae(rewards, values, next_values, terminations, dones, gamma: float, lam: fl
     return torch.as_tensor(advantages, device=rewards.device)
 
 
-def train_value(critic: Critic, optimizer, obs, returns, epochs: int, minibatch_size: int) -> float:
-    """Adam on the MSE to the GAE returns A_t + V(s_t), `epochs` shuffled passes of minibatches (sb3's critic update);
-    returns the mean minibatch loss."""
-    total = torch.zeros((), device=obs.device)
+def normalized(x: torch.Tensor) -> torch.Tensor:
+    return (x - x.mean()) / (x.std() + 1e-8)
+
+
+def train_value(critic: Critic, optimizer, obs, returns, epochs: int, minibatch_size: int,
+                max_grad_norm: Optional[float] = None, policy_step: Optional[Callable[[torch.Tensor], bool]] = None):
+    """Adam on the MSE to the GAE returns A_t + V(s_t), `epochs` shuffled passes of minibatches (sb3's critic update),
+    the gradient norm clipped to max_grad_norm as the PR's of 0.5 MSE. policy_step(idx), where given, follows each
+    minibatch's Adam step (the PR's loop, L347-386); once it returns True for an epoch's last minibatch, no further
+    epoch starts (L388-390). Returns the mean minibatch loss and the number of minibatch steps."""
+    total, steps = torch.zeros((), device=obs.device), 0
     for _ in range(epochs):
         perm = torch.randperm(len(obs), device=obs.device)
         for start in range(0, len(obs), minibatch_size):
@@ -391,9 +460,15 @@ def train_value(critic: Critic, optimizer, obs, returns, epochs: int, minibatch_
             loss = F.mse_loss(critic(obs[idx]), returns[idx])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if max_grad_norm is not None:  # the gradient of the MSE is twice the PR's of 0.5 MSE (L349-352)
+                nn.utils.clip_grad_norm_(critic.parameters(), 2 * max_grad_norm)
             optimizer.step()
             total += loss.detach()
-    return total.item() / (epochs * math.ceil(len(obs) / minibatch_size))
+            steps += 1
+            stop = policy_step is not None and policy_step(idx)
+        if stop:
+            break
+    return total.item() / steps, steps
 
 
 # ---------------------------------------------------------------- acting, collecting, evaluating
@@ -489,7 +564,7 @@ def load_checkpoint(path: str, device):
 
 # ---------------------------------------------------------------- training
 def main(argv=None):
-    args = tyro.cli(Args, args=argv)
+    args = parse_args(argv)
     check_args(args)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if args.eval_checkpoint:
@@ -513,7 +588,7 @@ def train(args: Args, device):
     obs_dim = envs.single_observation_space.shape[0]
     actor, critic, normalizer = build(args, obs_dim, envs.single_action_space, device)
     fused = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    critic_optimizer = optim.Adam(critic.parameters(), lr=args.learning_rate, **fused)
+    critic_optimizer = optim.Adam(critic.parameters(), lr=args.learning_rate, eps=args.adam_eps, **fused)
 
     if args.track:
         import wandb
@@ -533,6 +608,9 @@ def train(args: Args, device):
     last_return = float("nan")
 
     for iteration in range(1, num_iterations + 1):
+        if args.anneal_lr:  # linearly to 0 over the run (PR L263-266)
+            critic_optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
+
         # ---- rollout with the current policy
         t_rollout = time.time()
         D, next_obs, episodes = collect_rollout(envs, actor, normalizer, next_obs, steps_per_env, device)
@@ -551,26 +629,38 @@ def train(args: Args, device):
             returns = (advantages + values).reshape(-1)
         flat = {k: D[k].reshape(args.num_steps, *D[k].shape[2:]) for k in ("obs", "u", "logp")}
         adv = advantages.reshape(-1)
-        if args.norm_adv:
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        trust_region = (args.target_kl, args.cg_damping, args.cg_iters, args.line_search_steps, args.line_search_shrink)
+        infos = []
 
-        # ---- the trust-region policy step (eqs. 3-4)
-        info = trpo_step(actor, flat["obs"], flat["u"], flat["logp"], adv, args.target_kl, args.cg_damping,
-                         args.cg_iters, args.line_search_steps, args.line_search_shrink)
-        rejected += not info["accepted"]
+        def policy_step(idx=None) -> bool:
+            """A trust-region step (eqs. 3-4) on the rollout, or on its minibatch idx; True: the approx KL is over."""
+            batch = [flat[k] if idx is None else flat[k][idx] for k in ("obs", "u", "logp")]
+            a = adv if idx is None else adv[idx]
+            infos.append(trpo_step(actor, *batch, normalized(a) if args.norm_adv else a, *trust_region))
+            return args.kl_early_stop and infos[-1]["approx_kl"] > args.target_kl
+
+        # ---- the policy step on the whole rollout, then the value network on the GAE returns (sb3); or, with
+        # --policy-per-minibatch, a policy step after each of the value network's minibatch steps (the PR)
+        if not args.policy_per_minibatch:
+            policy_step()
         t_policy = time.time() - t0
-
-        # ---- the value network on the GAE returns
         t0 = time.time()
-        value_loss = train_value(critic, critic_optimizer, flat["obs"], returns, args.vf_epochs, args.minibatch_size)
-        t_value = time.time() - t0
+        value_loss, value_steps = train_value(critic, critic_optimizer, flat["obs"], returns, args.vf_epochs,
+                                              args.minibatch_size, args.max_grad_norm,
+                                              policy_step if args.policy_per_minibatch else None)
+        t_value = time.time() - t0  # with --policy-per-minibatch: the policy steps included
+        info = {k: float(np.mean([i[k] for i in infos])) for k in infos[0]}  # the mean over this update's steps
+        rejected += sum(not i["accepted"] for i in infos)
 
         # ---- logging (CleanRL keys), once per update
-        writer.add_scalar("charts/learning_rate", args.learning_rate, global_step)
+        writer.add_scalar("charts/learning_rate", critic_optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("losses/policy_steps", len(infos), global_step)
+        writer.add_scalar("losses/value_steps", value_steps, global_step)
+        writer.add_scalar("losses/approx_kl", info["approx_kl"], global_step)
         writer.add_scalar("losses/kl", info["kl"], global_step)
         writer.add_scalar("losses/surrogate_improvement", info["improvement"], global_step)
         writer.add_scalar("losses/line_search_steps", info["steps"], global_step)
-        writer.add_scalar("losses/line_search_accepted", float(info["accepted"]), global_step)
+        writer.add_scalar("losses/line_search_accepted", info["accepted"], global_step)
         writer.add_scalar("losses/full_step_kl", info["full_step_kl"], global_step)
         writer.add_scalar("losses/rejected_updates", rejected, global_step)
         writer.add_scalar("losses/policy_objective", info["objective"], global_step)

@@ -3,6 +3,7 @@ truncations bootstrap from the true final observation), the presets and every Fi
 and DM-Control, learning, determinism, bad input and save/load. Numbers in comments say why a threshold is
 where it is."""
 import math
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -250,18 +251,34 @@ def test_train_bootstraps_truncations_from_the_final_observation(in_tmp, monkeyp
 
 # ---------------------------------------------------------------- 4. presets and every Figure 1 flag
 @pytest.mark.parametrize("flags, expected", [
-    ([], dict(hidden_size=64, layer_norm=False, num_steps=2048, num_minibatches=32, minibatch_size=64)),
-    (["--config", "ours"], dict(hidden_size=256, layer_norm=True, num_steps=5000, num_minibatches=20, minibatch_size=250)),
-    (["--config", "ours", "--hidden-size", "64", "--no-layer-norm", "--num-steps", "1000"],
-     dict(hidden_size=64, layer_norm=False, num_steps=1000, num_minibatches=4, minibatch_size=250)),
+    ([], dict(hidden_size=64, layer_norm=False, num_steps=2048, num_minibatches=32, minibatch_size=64, update_epochs=10)),
+    (["--config", "ours"],  # Table 2, and the authors' launcher's 20 epochs
+     dict(hidden_size=256, layer_norm=True, num_steps=5000, num_minibatches=20, minibatch_size=250, update_epochs=20)),
+    (["--config", "ours", "--hidden-size", "64", "--no-layer-norm", "--num-steps", "1000", "--update-epochs", "3"],
+     dict(hidden_size=64, layer_norm=False, num_steps=1000, num_minibatches=4, minibatch_size=250, update_epochs=3)),
     (["--num-steps", "1000", "--config", "ours", "--num-minibatches", "10"],
-     dict(hidden_size=256, layer_norm=True, num_steps=1000, num_minibatches=10, minibatch_size=100)),
-    (["--minibatch-size", "128"], dict(hidden_size=64, num_steps=2048, num_minibatches=16, minibatch_size=128)),
+     dict(hidden_size=256, layer_norm=True, num_steps=1000, num_minibatches=10, minibatch_size=100, update_epochs=20)),
+    (["--minibatch-size", "128"],
+     dict(hidden_size=64, num_steps=2048, num_minibatches=16, minibatch_size=128, update_epochs=10)),
 ])
-def test_presets_and_explicit_flags_override_them(flags, expected):
+def test_presets_and_explicit_flags_override_them(in_tmp, monkeypatch, flags, expected):
     args = ppo.parse_args(flags)
     assert {k: getattr(args, k) for k in expected} == expected
     assert (args.gae_lambda, args.learning_rate, args.norm_obs, args.norm_reward, args.norm_adv) == (0.95, 3e-4, True, True, True)
+    # and train gets them: one update is update_epochs x num_minibatches Adam steps on minibatches of minibatch_size
+    steps, sizes, policy_loss = [], [], ppo.ppo_policy_loss
+
+    class SpyAdam(torch.optim.Adam):
+        def step(self, closure=None):
+            steps.append(1)
+            return super().step(closure)
+
+    monkeypatch.setattr(ppo, "optim", SimpleNamespace(Adam=SpyAdam))
+    monkeypatch.setattr(ppo, "ppo_policy_loss", lambda *a: sizes.append(len(a[0])) or policy_loss(*a))
+    out = ppo.main([*flags, "--total-timesteps", str(args.num_steps), "--eval-episodes", "1", "--no-progress-bar",
+                    "--no-cuda"])
+    assert len(steps) == expected["update_epochs"] * expected["num_minibatches"] and set(sizes) == {args.minibatch_size}
+    check_run(out, args.hidden_size, 4 if args.layer_norm else 0)
 
 
 FLAGS = {

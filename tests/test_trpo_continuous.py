@@ -1,9 +1,10 @@
 """Tests of trpo_continuous.py: conjugate gradient, the Fisher-vector product against explicit matrices, one trust-region
 step (KL bound, improvement, rejection), GAE and the data path (no reset transitions, truncations bootstrap from the
-true final observation), the normaliser, runs on MuJoCo and DM-Control, learning, determinism, bad input and save/load.
-Numbers in comments say why a threshold is where it is."""
+true final observation), the normaliser, runs on MuJoCo and DM-Control, --config paper (CleanRL PR 435's loop),
+learning, determinism, bad input and save/load. Numbers in comments say why a threshold is where it is."""
 import copy
 import math
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -279,6 +280,161 @@ def test_a_rejected_step_leaves_the_policy_unchanged_and_is_logged(in_tmp):
     assert all(torch.equal(p, q) for p, q in zip(out.actor.parameters(), initial.parameters()))
 
 
+# ---------------------------------------------------------------- 4b. --config paper: CleanRL PR 435 with the launcher's values
+PAPER = dict(num_envs=1, num_steps=5120, minibatch_size=160, vf_epochs=10, learning_rate=3e-4, anneal_lr=True,
+             adam_eps=1e-5, max_grad_norm=0.5, cg_iters=10, line_search_shrink=0.5, policy_per_minibatch=True,
+             kl_early_stop=True, gamma=0.99, gae_lambda=0.95, target_kl=0.01, cg_damping=0.1, line_search_steps=10,
+             hidden_size=64, norm_obs=True, norm_reward=True, norm_adv=True)
+PAPER_RUN = ["--config", "paper", "--eval-episodes", "1", "--no-progress-bar", "--no-cuda"]
+
+
+def test_paper_config_sets_the_pr_and_launcher_values_and_explicit_flags_override_it():
+    pick = lambda args: {k: getattr(args, k) for k in PAPER}
+    assert pick(trpo.parse_args(["--config", "paper"])) == PAPER
+    assert trpo.parse_args([]) == trpo.Args()  # the zoo defaults stay the defaults
+    overrides = dict(num_steps=320, line_search_shrink=0.8, kl_early_stop=False, anneal_lr=False, num_envs=2)
+    flags = ["--num-steps", "320", "--line-search-shrink", "0.8", "--no-kl-early-stop", "--no-anneal-lr", "--num-envs", "2"]
+    for argv in (["--config", "paper", *flags], [*flags, "--config", "paper"]):  # wherever --config stands
+        assert pick(trpo.parse_args(argv)) == PAPER | overrides
+    assert trpo.parse_args(["--config", "zoo", "--cg-iters", "10"]) == trpo.Args(cg_iters=10)
+
+
+class Spies:
+    """Installs spies on a trpo run: rollouts (their obs and u), GAE advantages, each value Adam step (lr, eps) and
+    each trust-region step (its u, advantages and info), all in one `events` list in the order they happened."""
+
+    def __init__(self, monkeypatch):
+        self.events = []
+        real_collect, real_gae, real_step = trpo.collect_rollout, trpo.gae, trpo.trpo_step
+        events = self.events
+
+        class SpyAdam(torch.optim.Adam):
+            def step(self, closure=None):
+                events.append(("value", self.param_groups[0]["lr"], self.param_groups[0]["eps"]))
+                return super().step(closure)
+
+        def collect(*a):
+            out = real_collect(*a)
+            events.append(("rollout", out[0]))
+            return out
+
+        def gae(*a):
+            out = real_gae(*a)
+            events.append(("gae", out))
+            return out
+
+        def step(actor, obs, u, oldlogp, advantages, *rest):
+            info = real_step(actor, obs, u, oldlogp, advantages, *rest)
+            events.append(("policy", u, advantages, info))
+            return info
+
+        monkeypatch.setattr(trpo, "optim", SimpleNamespace(Adam=SpyAdam))
+        monkeypatch.setattr(trpo, "collect_rollout", collect)
+        monkeypatch.setattr(trpo, "gae", gae)
+        monkeypatch.setattr(trpo, "trpo_step", step)
+
+    def updates(self):
+        """One dict per update: its rollout, GAE advantages and the value and policy events that followed, in order."""
+        out = []
+        for event in self.events:
+            if event[0] == "rollout":
+                out.append(dict(rollout=event[1], steps=[]))
+            elif event[0] == "gae":
+                out[-1]["advantages"] = event[1]
+            else:
+                out[-1]["steps"].append(event)
+        return out
+
+
+def test_paper_config_collects_5120_steps_and_interleaves_10_epochs_of_32_value_and_policy_minibatches(
+        in_tmp, monkeypatch):
+    spies = Spies(monkeypatch)
+    out = trpo.main([*PAPER_RUN, "--total-timesteps", "5120", "--no-kl-early-stop"])  # every epoch runs
+    ((update,),) = [spies.updates()]
+    assert update["rollout"]["obs"].shape == (5120, 1, 11) and out.global_step == 5120  # one env, 5120 steps
+    steps = update["steps"]
+    # the PR's loop: 10 epochs x 32 minibatches, each an Adam step of the value network then a policy step
+    assert [e[0] for e in steps] == ["value", "policy"] * 320
+    assert {e[1:] for e in steps if e[0] == "value"} == {(3e-4, 1e-5)}  # the first update's lr is the full 3e-4
+    row = {u.numpy().tobytes(): i for i, u in enumerate(update["rollout"]["u"].reshape(5120, 3))}
+    raw = update["advantages"].reshape(5120)
+    policy = [e for e in steps if e[0] == "policy"]
+    idx = [torch.tensor([row[u.numpy().tobytes()] for u in e[1]]) for e in policy]
+    for epoch in range(10):  # each epoch's 32 minibatches of 160 cover the rollout once
+        assert sorted(torch.cat(idx[32 * epoch : 32 * epoch + 32]).tolist()) == list(range(5120))
+    assert {len(i) for i in idx} == {160}
+    for i, (_, _, adv, _) in zip(idx, policy):  # advantages normalised per minibatch, not over the rollout
+        torch.testing.assert_close(adv, (raw[i] - raw[i].mean()) / (raw[i].std() + 1e-8))
+    assert all(e[3]["kl"] <= 0.01 for e in policy) and sum(e[3]["accepted"] for e in policy) > 160
+    scalars = read_scalars(out.run_dir)
+    assert scalars["losses/value_steps"] == scalars["losses/policy_steps"] == [(5120, 320.0)]
+
+
+def test_paper_config_anneals_the_value_learning_rate_and_stops_the_epochs_once_the_approx_kl_is_over(
+        in_tmp, monkeypatch):
+    spies = Spies(monkeypatch)
+    out = trpo.main([*PAPER_RUN, "--num-steps", "320", "--total-timesteps", "960"])  # 3 updates of 2 minibatches
+    updates = spies.updates()
+    assert [u["rollout"]["obs"].shape[0] for u in updates] == [320, 320, 320]  # --num-steps won over the preset
+    epochs_run = []
+    for k, update in enumerate(updates):
+        values = [e for e in update["steps"] if e[0] == "value"]
+        policy = [e for e in update["steps"] if e[0] == "policy"]
+        assert [e[0] for e in update["steps"]] == ["value", "policy"] * len(policy)
+        # the value network's lr falls linearly from 3e-4 to 0 over the run: 3e-4, 2e-4, 1e-4 for the 3 updates
+        assert [e[1] for e in values] == pytest.approx([3e-4 * (1 - k / 3)] * len(values))
+        # the epochs end after the first whose last minibatch had approx KL > target_kl, measured before its step
+        last_kl = [e[3]["approx_kl"] for e in policy[1::2]]
+        assert len(policy) == 2 * len(last_kl)
+        assert all(kl <= 0.01 for kl in last_kl[:-1]) and (last_kl[-1] > 0.01 or len(last_kl) == 10)
+        epochs_run.append(len(last_kl))
+    assert any(1 < n < 10 for n in epochs_run), epochs_run  # both a continued and a stopped epoch were seen (seen: 2)
+    lrs = [v for _, v in read_scalars(out.run_dir)["charts/learning_rate"]]
+    assert lrs == pytest.approx([3e-4, 2e-4, 1e-4])
+
+
+def test_paper_line_search_shrinks_or_rejects_a_full_step_that_breaks_the_kl_bound():
+    # a policy step along the log-std only: advantages z^2 - 1 on antithetic samples u = mean +- std z give no gradient
+    # on the mean. For a log-std step d, KL(new || old) = (e^(2d) - 1) / 2 - d exceeds its quadratic model d^2, and the
+    # damped full step (1 + damping / 2) d^2 = delta gives KL 0.010175 > delta = 0.01
+    paper = trpo.parse_args(["--config", "paper"])
+    torch.manual_seed(0)
+    actor = trpo.Actor(3, box(1), 16).double()
+    obs = torch.randn(512, 3, dtype=torch.float64).repeat(2, 1)
+    z = torch.randn(512, 1, dtype=torch.float64)
+    z = torch.cat([z, -z])
+    with torch.no_grad():
+        mean, log_std = actor(obs)
+        u = mean + log_std.exp() * z
+        logp = trpo.gaussian_log_prob(mean, log_std, u)
+    adv = (z.pow(2) - 1).sum(-1)
+    adv = (adv - adv.mean()) / adv.std()
+    d_full = math.sqrt(paper.target_kl / (1 + paper.cg_damping / 2))
+    kl_of = lambda d: (math.exp(2 * d) - 1) / 2 - d
+    before = {name: p.detach().clone() for name, p in actor.named_parameters()}
+
+    def paper_step(line_search_steps):
+        return trpo.trpo_step(actor, obs, u, logp, adv, paper.target_kl, paper.cg_damping, paper.cg_iters,
+                              line_search_steps, paper.line_search_shrink)
+
+    info = paper_step(1)  # the full step only: rejected, the parameters restored bit for bit
+    assert info["full_step_kl"] == pytest.approx(kl_of(d_full), rel=1e-6) and info["full_step_kl"] > 0.01
+    assert not info["accepted"] and info["kl"] == 0.0
+    assert all(torch.equal(p, before[name]) for name, p in actor.named_parameters())
+    info = paper_step(paper.line_search_steps)  # the paper's 10 steps: the first halving is kept
+    assert info["accepted"] and info["steps"] == 2
+    assert info["kl"] == pytest.approx(kl_of(d_full / 2), rel=1e-6) and info["kl"] <= 0.01 and info["improvement"] > 0
+    assert (actor.log_std - before["log_std"]).item() == pytest.approx(d_full / 2, rel=1e-6)
+    assert all(torch.allclose(p, before[name], atol=1e-12) for name, p in actor.named_parameters() if name != "log_std")
+
+
+def test_trpo_step_refuses_advantages_that_would_broadcast_to_n_by_n():
+    # the PR's line search multiplies [N, 1] advantages by [N] ratios (an [N, N] product); here that is an error
+    actor, obs, u, logp, adv = fixed_batch()
+    with pytest.raises(ValueError, match=r"advantages of shape \(1024, 1\)"):
+        step(actor, obs, u, logp, adv[:, None])
+
+
 # ---------------------------------------------------------------- 5. learning
 def test_learns_inverted_pendulum(in_tmp):
     """Seeded short run: the deterministic policy must balance for 900+ of 1000 steps (random policy: ~5 steps; with a
@@ -302,6 +458,9 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
     (["--line-search-shrink", "1.5"], "--line-search-shrink must lie in (0, 1)"),
     (["--num-steps", "0"], "--num-envs, --minibatch-size and --num-steps must be positive"),
     (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
+    (["--kl-early-stop"], "--kl-early-stop needs --policy-per-minibatch"),
+    (["--config", "paper", "--minibatch-size", "1"], "--norm-adv with --policy-per-minibatch needs --minibatch-size 2"),
+    (["--config", "paper", "--max-grad-norm", "0"], "--max-grad-norm must be positive"),
 ])
 def test_bad_input_gives_one_clear_error_line(flags, message):
     assert_one_error_line("trpo_continuous.py", [*flags, "--total-timesteps", "10000"], message)
