@@ -92,7 +92,7 @@ def test_log_prob_is_in_the_policy_units_whatever_the_env_bounds():
 
 def test_soft_rewards_targets_and_temperature_do_not_depend_on_the_action_bounds(in_tmp, monkeypatch):
     """Hopper behind RescaleAction to +-0.4 is the same task as Hopper at +-1 for a policy in tanh units: a seeded run
-    logs the same alpha, entropy, Q values, critic loss and advantages (today's Humanoid has +-0.4 on 17 dims)."""
+    logs the same alpha, entropy, Q values, critic loss and advantages (Humanoid-v5 has +-0.4 on 17 dims)."""
     runs, make_env = [], ppo.make_env
     for low in (-1.0, -0.4):
         rescale = lambda env_id, render_mode=None, low=low: gym.wrappers.RescaleAction(
