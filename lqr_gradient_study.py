@@ -52,7 +52,7 @@ class Args:
     results_dir: str = "results/lqr_gradient_study"
     """folder that receives the CSV and the Figure 3 style PNG"""
     quick: bool = False
-    """smoke-test scale, finishes in minutes on 2 cores: overrides num_runs=2, total_interactions=40000, td_updates_per_iter=500, hidden_size=64"""
+    """smoke-test scale (minutes on 2 cores): 2 runs, 40000 interactions, 500 TD updates per iteration, width 64"""
     dims: tuple[int, ...] = (2, 8, 16)
     """LQR state dimensions, one figure panel each (action dimension is max(1, n // 2))"""
     configs: tuple[str, ...] = CONFIGS
@@ -104,11 +104,23 @@ def finalize_args(args: Args) -> Args:
         args = dataclasses.replace(args, **QUICK_OVERRIDES)
     unknown = [c for c in args.configs if c not in CONFIGS]
     if unknown or not args.configs:
-        raise SystemExit(f"error: unknown configuration(s) {unknown or '(none given)'}; choose from {', '.join(CONFIGS)}")
+        raise SystemExit(
+            f"error: unknown configuration(s) {unknown or '(none given)'}; choose from {', '.join(CONFIGS)}"
+        )
     if len(set(args.configs)) != len(args.configs):
         raise SystemExit("error: --configs lists a configuration twice")
-    positive = ("num_runs", "interactions_per_iter", "td_updates_per_iter", "eval_every", "total_interactions",
-                "buffer_size", "batch_size", "hidden_size", "threads", "eval_chunk")
+    positive = (
+        "num_runs",
+        "interactions_per_iter",
+        "td_updates_per_iter",
+        "eval_every",
+        "total_interactions",
+        "buffer_size",
+        "batch_size",
+        "hidden_size",
+        "threads",
+        "eval_chunk",
+    )
     for name in positive:
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -119,8 +131,10 @@ def finalize_args(args: Args) -> Args:
     if args.num_critics < 1 or args.score_samples < 2:
         raise SystemExit("error: --num-critics must be >= 1 and --score-samples >= 2")
     if args.eval_every % args.interactions_per_iter or args.total_interactions % args.eval_every:
-        raise SystemExit("error: --eval-every must be a multiple of --interactions-per-iter, "
-                         "and --total-interactions a multiple of --eval-every")
+        raise SystemExit(
+            "error: --eval-every must be a multiple of --interactions-per-iter, "
+            "and --total-interactions a multiple of --eval-every"
+        )
     if args.buffer_size < args.interactions_per_iter:
         raise SystemExit("error: --buffer-size must hold at least one iteration (--interactions-per-iter)")
     if not 0.0 < args.gamma < 1.0 or args.sigma <= 0 or args.learning_rate <= 0 or args.reward_scale <= 0:
@@ -183,8 +197,9 @@ def value_constant(sys: LQRSystem, P: np.ndarray, sigma: float, gamma: float) ->
 def q_matrix(sys: LQRSystem, P: np.ndarray, gamma: float) -> np.ndarray:
     """H with Q(x,u) = [x;u]ᵀ H [x;u] + q_constant: H = [[Q + γAᵀPA, γAᵀPB], [γBᵀPA, R + γBᵀPB]]."""
     A, B = sys.A, sys.B
-    return np.block([[sys.Q + gamma * A.T @ P @ A, gamma * A.T @ P @ B],
-                     [gamma * B.T @ P @ A, sys.R + gamma * B.T @ P @ B]])
+    return np.block(
+        [[sys.Q + gamma * A.T @ P @ A, gamma * A.T @ P @ B], [gamma * B.T @ P @ A, sys.R + gamma * B.T @ P @ B]]
+    )
 
 
 def q_constant(sys: LQRSystem, P: np.ndarray, sigma: float, gamma: float) -> float:
@@ -309,9 +324,14 @@ class ReplayBuffer:
         self.ptr, self.size = 0, 0
 
     def add(self, states, actions, rewards, next_states):
-        rows = torch.cat([torch.as_tensor(x, dtype=torch.float32) for x in
-                          (states, actions, np.asarray(rewards)[..., None], next_states)], dim=-1)
-        rows = rows[:, -self.capacity:]  # more than capacity at once: only the newest survive
+        rows = torch.cat(
+            [
+                torch.as_tensor(x, dtype=torch.float32)
+                for x in (states, actions, np.asarray(rewards)[..., None], next_states)
+            ],
+            dim=-1,
+        )
+        rows = rows[:, -self.capacity :]  # more than capacity at once: only the newest survive
         self.data[:, (self.ptr + torch.arange(rows.shape[1])) % self.capacity] = rows
         self.ptr = int((self.ptr + rows.shape[1]) % self.capacity)
         self.size = min(self.size + rows.shape[1], self.capacity)
@@ -330,7 +350,7 @@ class ReplayBuffer:
         offsets = (torch.rand(len(group_runs), batch_size, generator=generator) * windows[:, None]).long()
         rows = self.data[group_runs[:, None], (self.ptr - 1 - offsets) % self.capacity]
         n, m = self.n, self.m
-        return rows[..., :n], rows[..., n:n + m], rows[..., n + m], rows[..., n + m + 1:]
+        return rows[..., :n], rows[..., n : n + m], rows[..., n + m], rows[..., n + m + 1 :]
 
 
 class BatchedCritic(torch.nn.Module):
@@ -344,7 +364,10 @@ class BatchedCritic(torch.nn.Module):
         self.weights, self.biases = torch.nn.ParameterList(), torch.nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):  # torch.nn.Linear's default initialisation
             bound = 1.0 / math.sqrt(fan_in)
-            for plist, shape in ((self.weights, (num_models, fan_in, fan_out)), (self.biases, (num_models, 1, fan_out))):
+            for plist, shape in (
+                (self.weights, (num_models, fan_in, fan_out)),
+                (self.biases, (num_models, 1, fan_out)),
+            ):
                 plist.append(torch.nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound))
         self.ln_gain = torch.nn.Parameter(torch.ones(2, num_models, 1, hidden))
         self.ln_bias = torch.nn.Parameter(torch.zeros(2, num_models, 1, hidden))
@@ -376,7 +399,7 @@ def td_targets(rewards, q_next, gamma: float, min_target):
 
 
 def _chunks(states, chunk: int):
-    return [states[..., i:i + chunk, :] for i in range(0, states.shape[-2], chunk)]
+    return [states[..., i : i + chunk, :] for i in range(0, states.shape[-2], chunk)]
 
 
 def pathwise_gradient(critic, states, K, chunk: int = 1000):
@@ -477,21 +500,34 @@ def evaluate(args: Args, n: int, interactions: int, critic, systems, K, states, 
     """Cosine / relative error of each critic's gradient estimates against the exact target
     -reward_scale (1 - γ) ∇_K J, on the current policy's interactions (states [R, T, n])."""
     C = args.num_critics
-    truth = torch.as_tensor(np.stack([target_gradient(sys, k, args.sigma, args.gamma, args.reward_scale)
-                                      for sys, k in zip(systems, K)]), dtype=torch.float32)
+    truth = torch.as_tensor(
+        np.stack([target_gradient(sys, k, args.sigma, args.gamma, args.reward_scale) for sys, k in zip(systems, K)]),
+        dtype=torch.float32,
+    )
     model_runs = group_runs.repeat_interleave(C)
     s = torch.as_tensor(states, dtype=torch.float32)[model_runs]
     Km = torch.as_tensor(K, dtype=torch.float32)[model_runs]
-    estimates = dict(pathwise=pathwise_gradient(critic, s, Km, args.eval_chunk),
-                     score=score_gradient(critic, s, Km, args.sigma, args.score_samples, gen, args.eval_chunk))
+    estimates = dict(
+        pathwise=pathwise_gradient(critic, s, Km, args.eval_chunk),
+        score=score_gradient(critic, s, Km, args.sigma, args.score_samples, gen, args.eval_chunk),
+    )
     rows = []
     for estimator, g in estimates.items():
         cos, rel = cosine_similarity(g, truth[model_runs]), relative_error(g, truth[model_runs])
         for model in range(len(model_runs)):
             group, critic_id = divmod(model, C)
-            rows.append(dict(dimension=n, configuration=args.configs[group % len(args.configs)],
-                             run=int(model_runs[model]), interactions=interactions, critic=critic_id,
-                             estimator=estimator, cosine=float(cos[model]), relative_error=float(rel[model])))
+            rows.append(
+                dict(
+                    dimension=n,
+                    configuration=args.configs[group % len(args.configs)],
+                    run=int(model_runs[model]),
+                    interactions=interactions,
+                    critic=critic_id,
+                    estimator=estimator,
+                    cosine=float(cos[model]),
+                    relative_error=float(rel[model]),
+                )
+            )
     return rows
 
 
@@ -510,10 +546,17 @@ def plot_figure3(rows, args: Args, path: str):
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, n in zip(axes[0], args.dims):
         for e, estimator in enumerate(ESTIMATORS):
-            data = [[r["cosine"] for r in rows if (r["dimension"], r["configuration"], r["estimator"]) == (n, c, estimator)]
-                    for c in args.configs]
-            box = ax.boxplot(data, positions=np.arange(len(args.configs)) + (e - 0.5) * 0.38, widths=0.34,
-                             patch_artist=True, showfliers=False)
+            data = [
+                [r["cosine"] for r in rows if (r["dimension"], r["configuration"], r["estimator"]) == (n, c, estimator)]
+                for c in args.configs
+            ]
+            box = ax.boxplot(
+                data,
+                positions=np.arange(len(args.configs)) + (e - 0.5) * 0.38,
+                widths=0.34,
+                patch_artist=True,
+                showfliers=False,
+            )
             for patch, color in zip(box["boxes"], colors):
                 patch.set(facecolor=color, alpha=0.8 if e == 0 else 0.35, hatch=None if e == 0 else "//")
         ax.set_xticks(np.arange(len(args.configs)), args.configs, rotation=20)
@@ -522,7 +565,9 @@ def plot_figure3(rows, args: Args, path: str):
         ax.set_ylim(max(-1.05, lowest - 0.05), 1.02)
         ax.axhline(1.0, color="gray", lw=0.5)
     axes[0][0].set_ylabel("cosine(estimated, true ∇_K J)")
-    fig.suptitle(f"{args.exp_name}: {args.num_runs} runs; filled: pathwise ∇_u Q̂, hatched: score function with baseline")
+    fig.suptitle(
+        f"{args.exp_name}: {args.num_runs} runs; filled: pathwise ∇_u Q̂, hatched: score function with baseline"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -539,8 +584,16 @@ def main():
     for n in args.dims:
         rows += study_dimension(args, n)
         for config in args.configs:
-            mean = {e: np.mean([r["cosine"] for r in rows if (r["dimension"], r["configuration"], r["estimator"]) == (n, config, e)])
-                    for e in ESTIMATORS}
+            mean = {
+                e: np.mean(
+                    [
+                        r["cosine"]
+                        for r in rows
+                        if (r["dimension"], r["configuration"], r["estimator"]) == (n, config, e)
+                    ]
+                )
+                for e in ESTIMATORS
+            }
             print(f"{n:>3}D {config:<13} mean cosine pathwise {mean['pathwise']:+.3f} score {mean['score']:+.3f}")
         print(f"    {n}D done after {time.time() - start:.0f}s", flush=True)
     write_csv(rows, os.path.join(args.results_dir, CSV_NAME))

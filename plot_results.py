@@ -37,7 +37,8 @@ import tyro  # noqa: E402
 @dataclass
 class Args:
     dirs: tyro.conf.Positional[Annotated[List[str], tyro.conf.arg(metavar="[DIR ... | LABEL=DIR ...]")]] = field(
-        default_factory=lambda: ["runs"])
+        default_factory=lambda: ["runs"]
+    )
     """sweep dirs (with a `runs/`) or dirs of run folders, a figure and table each; or LABEL=DIR ...: one for all"""
     key: str = "eval/episodic_return"
     """the tensorboard scalar to plot and tabulate"""
@@ -130,14 +131,18 @@ def load_runs(run_root: Path, key: str) -> Dict[Tuple[str, str, int], Run]:
         else:
             named.setdefault((parsed.env, parsed.exp, parsed.seed), []).append((parsed, d))
     if unparsable:
-        warn(f"skipped {len(unparsable)} folder(s) in {run_root} not named env__exp__seed__time: {', '.join(unparsable)}")
+        warn(
+            f"skipped {len(unparsable)} folder(s) in {run_root} not named env__exp__seed__time: {', '.join(unparsable)}"
+        )
     runs, missing = {}, []
     for ident, candidates in sorted(named.items()):
         candidates.sort(key=lambda c: (c[0].time, c[1].name))
         parsed, d = candidates[-1]
         if len(candidates) > 1:
-            warn(f"{len(candidates)} folders for env={ident[0]} exp={ident[1]} seed={ident[2]}: keeping the latest, "
-                 f"{d.name}; ignoring {', '.join(c[1].name for c in candidates[:-1])}")
+            warn(
+                f"{len(candidates)} folders for env={ident[0]} exp={ident[1]} seed={ident[2]}: keeping the latest, "
+                f"{d.name}; ignoring {', '.join(c[1].name for c in candidates[:-1])}"
+            )
         steps, values = read_scalar(d, key)
         if len(steps) == 0:
             missing.append(d.name)
@@ -154,8 +159,10 @@ def finished_only(runs: Dict[Tuple[str, str, int], Run], logs: Path) -> Dict[Tup
     kept = {k: r for k, r in runs.items() if (logs / k[1] / f"{k[0]}__{k[2]}.done").is_file()}
     left = sorted(set(runs) - set(kept))
     if left:
-        warn(f"left out {len(left)} unfinished run(s), with no .done in {logs} (--include-unfinished keeps them): "
-             + ", ".join(f"{env} {exp} seed {seed}" for env, exp, seed in left))
+        warn(
+            f"left out {len(left)} unfinished run(s), with no .done in {logs} (--include-unfinished keeps them): "
+            + ", ".join(f"{env} {exp} seed {seed}" for env, exp, seed in left)
+        )
     return kept
 
 
@@ -164,8 +171,10 @@ def relabel(runs: Dict[Tuple[str, str, int], Run], label: str) -> Dict[Tuple[str
     envs), and LABEL/exp where they have several."""
     several = len({exp for _, exp, _ in runs}) > 1
     shown = {exp: f"{label}/{exp}" if several else label for _, exp, _ in runs}
-    return {(env, shown[exp], seed): run._replace(name=run.name._replace(exp=shown[exp]))
-            for (env, exp, seed), run in runs.items()}
+    return {
+        (env, shown[exp], seed): run._replace(name=run.name._replace(exp=shown[exp]))
+        for (env, exp, seed), run in runs.items()
+    }
 
 
 # ---------------------------------------------------------------- maths
@@ -243,8 +252,16 @@ def iqm_with_ci(per_env: List[np.ndarray], resamples: int = 10000, seed: int = 0
     def statistic(*samples, axis=-1):
         return scipy.stats.trim_mean(np.concatenate(samples, axis=axis), 0.25, axis=axis)
 
-    res = scipy.stats.bootstrap(per_env, statistic, n_resamples=resamples, vectorized=True, paired=False,
-                                confidence_level=0.95, method="percentile", rng=np.random.default_rng(seed))
+    res = scipy.stats.bootstrap(
+        per_env,
+        statistic,
+        n_resamples=resamples,
+        vectorized=True,
+        paired=False,
+        confidence_level=0.95,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    )
     low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
     if not (np.isfinite(low) and np.isfinite(high)):
         return point, None, None
@@ -290,8 +307,11 @@ def write_table(path: Path, name: str, runs, key: str, resamples: int = 10000, s
             step_row.append(f"{np.mean([s for s, _ in seeds.values()]):.0f}")
         cells.append(row)
         steps.append(step_row)
-    lines += ["Final return: each seed's last logged (raw: unbinned, unsmoothed) value; `mean ± standard error "
-              "(number of seeds)` over seeds.", ""]
+    lines += [
+        "Final return: each seed's last logged (raw: unbinned, unsmoothed) value; `mean ± standard error "
+        "(number of seeds)` over seeds.",
+        "",
+    ]
     lines += md_table(["exp"] + envs, cells)
     lines += ["", "Env step of that final value, mean over seeds:", ""]
     lines += md_table(["exp"] + envs, steps)
@@ -302,16 +322,19 @@ def write_table(path: Path, name: str, runs, key: str, resamples: int = 10000, s
         per_env = [scores[(env, exp)] for env in envs if (env, exp) in scores]
         point, low, high = iqm_with_ci(per_env, resamples, seed)
         pooled = np.concatenate(per_env)
-        aggregate[exp] = dict(iqm=point, low=low, high=high, mean=float(pooled.mean()), envs=len(per_env),
-                              runs=len(pooled))
+        aggregate[exp] = dict(
+            iqm=point, low=low, high=high, mean=float(pooled.mean()), envs=len(per_env), runs=len(pooled)
+        )
         ci = "n/a" if low is None else f"[{low:.3f}, {high:.3f}]"
         rows.append([exp, f"{point:.3f}", ci, f"{pooled.mean():.3f}", str(len(per_env)), str(len(pooled))])
-    caption = (f"Aggregate over envs: each final return is min-max normalised per env, (x - min) / (max - min) with "
-               f"min and max over all runs of all exps in that env; IQM = interquartile mean "
-               f"(scipy.stats.trim_mean(x, 0.25)) of an exp's normalised scores pooled over its envs, with a "
-               f"stratified-bootstrap 95% percentile CI ({resamples} resamples, seeds resampled within each env, "
-               f"seed {seed}); n/a where an env has fewer than 2 seeds of the exp or all its scores are equal. "
-               f"An exp is aggregated over the envs it has runs in (`envs`).")
+    caption = (
+        f"Aggregate over envs: each final return is min-max normalised per env, (x - min) / (max - min) with "
+        f"min and max over all runs of all exps in that env; IQM = interquartile mean "
+        f"(scipy.stats.trim_mean(x, 0.25)) of an exp's normalised scores pooled over its envs, with a "
+        f"stratified-bootstrap 95% percentile CI ({resamples} resamples, seeds resampled within each env, "
+        f"seed {seed}); n/a where an env has fewer than 2 seeds of the exp or all its scores are equal. "
+        f"An exp is aggregated over the envs it has runs in (`envs`)."
+    )
     if degenerate:
         caption += f" All final returns are equal in {', '.join(degenerate)}: every run there scores 0.0."
     lines += ["", "## Aggregate over envs", "", caption, ""]
@@ -331,9 +354,11 @@ def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_
     nrows = math.ceil(len(envs) / ncols)
     width = max(6.0, 5.0 * ncols)
     counts = seed_counts(runs)
-    title = [f"{name}: mean ± {'SE' if band == 'se' else 'std'} over seeds, rolling mean over {window} bin(s) of "
-             f"{bin_size} steps",
-             "seeds per env: " + ", ".join(f"{exp} {fmt_count(counts[exp])}" for exp in exps)]
+    title = [
+        f"{name}: mean ± {'SE' if band == 'se' else 'std'} over seeds, rolling mean over {window} bin(s) of "
+        f"{bin_size} steps",
+        "seeds per env: " + ", ".join(f"{exp} {fmt_count(counts[exp])}" for exp in exps),
+    ]
     title = [wrapped for line in title for wrapped in textwrap.wrap(line, int(9 * width))]
     legend_cols = min(len(exps), 2 * ncols)
     legend_inches = 0.3 * math.ceil(len(exps) / legend_cols) + 0.15
@@ -341,8 +366,11 @@ def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_
     fig, axes = plt.subplots(nrows, ncols, figsize=(width, height), squeeze=False)
     for ax, env in zip(axes.flat, envs):
         for exp in exps:
-            curves = [bin_and_smooth(r.steps, r.values, bin_size, window)
-                      for (e, x, _), r in sorted(runs.items()) if e == env and x == exp]
+            curves = [
+                bin_and_smooth(r.steps, r.values, bin_size, window)
+                for (e, x, _), r in sorted(runs.items())
+                if e == env and x == exp
+            ]
             if not curves:
                 continue
             bins, mean, se, n = curve_stats(curves)
@@ -354,7 +382,7 @@ def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_
         ax.set_ylabel(key.split("/")[-1].replace("_", " "))
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
         ax.grid(alpha=0.3)
-    for ax in axes.flat[len(envs):]:
+    for ax in axes.flat[len(envs) :]:
         fig.delaxes(ax)
     fig.suptitle("\n".join(title))
     handles = [plt.Line2D([], [], color=colours[exp], lw=2) for exp in exps]
@@ -382,8 +410,10 @@ def check_args(args: Args) -> None:
 
 def check_name(what: str, name: str) -> None:
     if not SAFE_NAME.fullmatch(name) or "__" in name:
-        raise SystemExit(f"error: {what} {name!r} must be non-empty letters, digits and . _ + - (starting with a "
-                         f"letter or digit, no `__`)")
+        raise SystemExit(
+            f"error: {what} {name!r} must be non-empty letters, digits and . _ + - (starting with a "
+            f"letter or digit, no `__`)"
+        )
 
 
 def split_label(given: str) -> Optional[Tuple[str, str]]:
@@ -398,12 +428,16 @@ def labelled_dirs(args: Args) -> Optional[List[Tuple[str, str]]]:
     split = [split_label(given) for given in args.dirs]
     if all(s is None for s in split):
         if args.name is not None:
-            raise SystemExit("error: --name names the combined outputs of LABEL=DIR arguments; plain DIRs are named "
-                             "after themselves")
+            raise SystemExit(
+                "error: --name names the combined outputs of LABEL=DIR arguments; plain DIRs are named after themselves"
+            )
         return None
     if any(s is None for s in split):
-        raise SystemExit("error: give either plain DIRs or LABEL=DIR arguments, not both (a plain DIR: "
-                         + ", ".join(g for g, s in zip(args.dirs, split) if s is None) + ")")
+        raise SystemExit(
+            "error: give either plain DIRs or LABEL=DIR arguments, not both (a plain DIR: "
+            + ", ".join(g for g, s in zip(args.dirs, split) if s is None)
+            + ")"
+        )
     if args.name is None:
         raise SystemExit("error: LABEL=DIR arguments need --name NAME for their combined figure and table")
     check_name("--name", args.name)
@@ -422,8 +456,10 @@ def read_sweep(run_root: Path, args: Args) -> Dict[Tuple[str, str, int], Run]:
     if run_root.name == "runs" and logs.is_dir() and not args.include_unfinished:
         runs = finished_only(runs, logs)
     if not runs:
-        raise SystemExit(f"error: no runs with {args.key!r} in {run_root}"
-                         + ("" if args.include_unfinished else " (unfinished runs of a sweep need --include-unfinished)"))
+        raise SystemExit(
+            f"error: no runs with {args.key!r} in {run_root}"
+            + ("" if args.include_unfinished else " (unfinished runs of a sweep need --include-unfinished)")
+        )
     return runs
 
 

@@ -40,7 +40,7 @@ class Args:
     capture_video: bool = False
     """whether to record videos of the first evaluation episode of each evaluation (in `videos/{run_name}`)"""
     save_model: bool = False
-    """whether to save the agent and its normalisers to `runs/{run_name}/{exp_name}.cleanrl_model` at the end of training"""
+    """whether to save the agent and its normalisers to `runs/{run_name}/{exp_name}.cleanrl_model` at the end"""
     eval_checkpoint: Optional[str] = None
     """path of a saved model: evaluate it deterministically for --eval-episodes episodes and exit"""
     progress_bar: bool = True
@@ -129,14 +129,24 @@ def check_args(args: Args) -> None:
     problems = [
         (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
         (args.num_steps % max(args.num_envs, 1) != 0, "--num-steps must be divisible by --num-envs"),
-        (args.minibatch_size < 1 or args.num_minibatches < 1 or args.num_envs < 1,
-         "--minibatch-size, --num-minibatches and --num-envs must be positive"),
-        (args.minibatch_size * args.num_minibatches != args.num_steps,
-         f"--num-steps {args.num_steps} is not --num-minibatches {args.num_minibatches} "
-         f"minibatches of --minibatch-size {args.minibatch_size}"),
+        (
+            args.minibatch_size < 1 or args.num_minibatches < 1 or args.num_envs < 1,
+            "--minibatch-size, --num-minibatches and --num-envs must be positive",
+        ),
+        (
+            args.minibatch_size * args.num_minibatches != args.num_steps,
+            f"--num-steps {args.num_steps} is not --num-minibatches {args.num_minibatches} "
+            f"minibatches of --minibatch-size {args.minibatch_size}",
+        ),
         (args.update_epochs < 1, "--update-epochs must be at least 1"),
-        (args.norm_adv and args.minibatch_size < 2, "--norm-adv needs --minibatch-size 2 or more (the std of one sample)"),
-        (not (args.learning_rate > 0 and args.max_grad_norm > 0), "--learning-rate and --max-grad-norm must be positive"),
+        (
+            args.norm_adv and args.minibatch_size < 2,
+            "--norm-adv needs --minibatch-size 2 or more (the std of one sample)",
+        ),
+        (
+            not (args.learning_rate > 0 and args.max_grad_norm > 0),
+            "--learning-rate and --max-grad-norm must be positive",
+        ),
         (args.hidden_size < 1, "--hidden-size must be positive"),
         (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
         (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
@@ -160,7 +170,9 @@ def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
     except gym.error.Error as e:
         raise SystemExit(f"error: cannot make --env-id {env_id!r}: {e}")
     if not isinstance(env.action_space, gym.spaces.Box):
-        raise SystemExit(f"error: {env_id} has a {type(env.action_space).__name__} action space; PPO needs a continuous Box")
+        raise SystemExit(
+            f"error: {env_id} has a {type(env.action_space).__name__} action space; PPO needs a continuous Box"
+        )
     if isinstance(env.observation_space, gym.spaces.Dict):
         env = gym.wrappers.FlattenObservation(env)
     space = env.observation_space
@@ -371,8 +383,15 @@ def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
 
 
 # ---------------------------------------------------------------- acting, collecting, evaluating
-def collect_rollout(envs, actor, obs_norm: ObsNormalizer, reward_norm: RewardNormalizer, next_obs: np.ndarray,
-                    steps_per_env: int, device):
+def collect_rollout(
+    envs,
+    actor,
+    obs_norm: ObsNormalizer,
+    reward_norm: RewardNormalizer,
+    next_obs: np.ndarray,
+    steps_per_env: int,
+    device,
+):
     """One rollout of [T, N, ...] tensors: obs (normalised), actions (the unclipped Gaussian samples), rewards
     (normalised), next_obs (the normalised s'_t: the true final observation where an episode ended, normalised
     with the statistics of the observation it replaces), terminations, dones. next_obs comes in and goes out
@@ -443,7 +462,9 @@ def load_checkpoint(path: str, device):
         ckpt = torch.load(path, map_location=device, weights_only=False)
         saved = Args(**ckpt["args"])
     except Exception as e:  # no such file, not a torch file, or another script's checkpoint
-        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r} as a ppo_continuous.py --save-model file: {e!r}")
+        raise SystemExit(
+            f"error: cannot load --eval-checkpoint {path!r} as a ppo_continuous.py --save-model file: {e!r}"
+        )
     env = make_env(saved.env_id)
     obs_dim = env.observation_space.shape[0]
     actor = Actor(obs_dim, env.action_space, saved.hidden_size, saved.layer_norm).to(device)
@@ -491,10 +512,18 @@ def train(args: Args, device):
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, save_code=True)
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
     writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    )
 
     steps_per_env = args.num_steps // args.num_envs
     num_iterations = args.total_timesteps // args.num_steps
@@ -531,8 +560,9 @@ def train(args: Args, device):
             D["values"] = critic(D["obs"])
             next_values = torch.cat([D["values"][1:], torch.zeros_like(D["values"][:1])])
             next_values[cut] = critic(D["next_obs"][cut])
-            D["advantages"], D["returns"] = gae(D["rewards"], D["values"], next_values, D["terminations"],
-                                                D["dones"], args.gamma, args.gae_lambda)
+            D["advantages"], D["returns"] = gae(
+                D["rewards"], D["values"], next_values, D["terminations"], D["dones"], args.gamma, args.gae_lambda
+            )
         flat = {k: v.reshape(args.num_steps, *v.shape[2:]) for k, v in D.items()}
 
         # ---- K epochs of minibatch updates of the joint loss (CleanRL)
@@ -545,7 +575,8 @@ def train(args: Args, device):
                 mean, log_std = actor(mb["obs"])
                 newlogp = gaussian_log_prob(mean, log_std, mb["actions"])
                 pg_loss, old_approx_kl, approx_kl, clipfrac = ppo_policy_loss(
-                    newlogp, mb["logp"], mb["advantages"], args.clip_coef, args.norm_adv)
+                    newlogp, mb["logp"], mb["advantages"], args.clip_coef, args.norm_adv
+                )
                 v_loss = value_loss(critic(mb["obs"]), mb["values"], mb["returns"], args.clip_coef, args.clip_vloss)
                 entropy = gaussian_entropy(log_std).mean()
                 loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
@@ -579,28 +610,50 @@ def train(args: Args, device):
             writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
             eval_history.append((global_step, float(np.mean(eval_returns))))
             if not args.progress_bar:  # without a bar, one line per evaluation (benchmark.sh's logs)
-                print(f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
-                      f"SPS={int(global_step / (time.time() - start_time))}", flush=True)
+                print(
+                    f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
+                    f"SPS={int(global_step / (time.time() - start_time))}",
+                    flush=True,
+                )
             while next_eval <= global_step:
                 next_eval += args.eval_every
         bar.update(args.num_steps)
-        bar.set_postfix(SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}")
+        bar.set_postfix(
+            SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}"
+        )
     bar.close()
 
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
-        torch.save({"args": asdict(args), "actor": actor.state_dict(), "critic": critic.state_dict(),
-                    "obs_rms": obs_norm.state_dict(), "reward_rms": reward_norm.state_dict(),
-                    "global_step": global_step, "eval_return": float(np.mean(eval_returns))}, model_path)
+        torch.save(
+            {
+                "args": asdict(args),
+                "actor": actor.state_dict(),
+                "critic": critic.state_dict(),
+                "obs_rms": obs_norm.state_dict(),
+                "reward_rms": reward_norm.state_dict(),
+                "global_step": global_step,
+                "eval_return": float(np.mean(eval_returns)),
+            },
+            model_path,
+        )
         print(f"model saved to {model_path}")
     envs.close()
     eval_env.close()
     writer.close()
     if args.track:
         wandb.finish()
-    return SimpleNamespace(run_dir=f"runs/{run_name}", actor=actor, critic=critic, obs_norm=obs_norm,
-                           reward_norm=reward_norm, eval_returns=eval_returns, eval_history=eval_history,
-                           global_step=global_step, args=args)
+    return SimpleNamespace(
+        run_dir=f"runs/{run_name}",
+        actor=actor,
+        critic=critic,
+        obs_norm=obs_norm,
+        reward_norm=reward_norm,
+        eval_returns=eval_returns,
+        eval_history=eval_history,
+        global_step=global_step,
+        args=args,
+    )
 
 
 if __name__ == "__main__":

@@ -67,7 +67,7 @@ class Args:
     update_epochs: int = 10
     """the number of epochs per update; each is one critic pass over B, then one actor pass over D"""
     min_critic_minibatches: int = 100
-    """the critic takes at least this many minibatches per epoch, drawn with replacement while B is small (authors' code)"""
+    """the critic takes at least this many minibatches per epoch, with replacement while B is small (authors' code)"""
     clip_coef: float = 0.25
     """the PPO surrogate clipping coefficient"""
     max_grad_norm: float = 0.5
@@ -93,7 +93,7 @@ class Args:
 
     # Ablations (each flag touches one place in the code)
     bounded_actions: bool = True
-    """tanh-bounded Gaussian actor (§4.1); --no-bounded-actions: plain Gaussian clipped on its way into the env (Fig. 6)"""
+    """tanh-bounded Gaussian actor (§4.1); --no-bounded-actions: plain Gaussian, clipped only into the env (Fig. 6)"""
     off_policy_critic: bool = True
     """critics train on the replay buffer (§4.2); --no-off-policy-critic: only on the current rollout (Fig. 6)"""
     min_target: bool = False
@@ -107,17 +107,26 @@ class Args:
 def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is built."""
     problems = [
-        (args.minibatch_size < 1 or args.num_envs < 1 or args.num_steps < 1,
-         "--minibatch-size, --num-envs and --num-steps must be positive"),
+        (
+            args.minibatch_size < 1 or args.num_envs < 1 or args.num_steps < 1,
+            "--minibatch-size, --num-envs and --num-steps must be positive",
+        ),
         (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
         (args.num_steps % max(args.num_envs, 1) != 0, "--num-steps must be divisible by --num-envs"),
-        (args.num_steps % max(args.minibatch_size, 1) != 0,
-         f"--num-steps {args.num_steps} is not divisible into minibatches of --minibatch-size {args.minibatch_size}"),
-        (args.buffer_size < args.num_steps,
-         f"--buffer-size {args.buffer_size} must hold at least one rollout (--num-steps {args.num_steps})"),
+        (
+            args.num_steps % max(args.minibatch_size, 1) != 0,
+            f"--num-steps {args.num_steps} is not divisible into minibatches of --minibatch-size {args.minibatch_size}",
+        ),
+        (
+            args.buffer_size < args.num_steps,
+            f"--buffer-size {args.buffer_size} must hold at least one rollout (--num-steps {args.num_steps})",
+        ),
         (args.num_critics < 1, "--num-critics must be at least 1"),
         (args.hidden_size < 1, "--hidden-size must be positive"),
-        (not (args.learning_rate > 0 and args.max_grad_norm > 0), "--learning-rate and --max-grad-norm must be positive"),
+        (
+            not (args.learning_rate > 0 and args.max_grad_norm > 0),
+            "--learning-rate and --max-grad-norm must be positive",
+        ),
         (args.min_target and args.num_critics < 2, "--min-target needs --num-critics 2 or more"),
         (args.num_action_samples < 1, "--num-action-samples must be at least 1"),
         (args.update_epochs < 1, "--update-epochs must be at least 1"),
@@ -145,7 +154,9 @@ def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
     except gym.error.Error as e:
         raise SystemExit(f"error: cannot make --env-id {env_id!r}: {e}")
     if not isinstance(env.action_space, gym.spaces.Box):
-        raise SystemExit(f"error: {env_id} has a {type(env.action_space).__name__} action space; PPO+ needs a continuous Box")
+        raise SystemExit(
+            f"error: {env_id} has a {type(env.action_space).__name__} action space; PPO+ needs a continuous Box"
+        )
     if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
         raise SystemExit(f"error: {env_id} has unbounded actions; PPO+ rescales actions to finite Box bounds")
     if isinstance(env.observation_space, gym.spaces.Dict):
@@ -306,7 +317,8 @@ def soft_gae(q_taken, alpha_logp, rewards, values, next_values, terminations, do
     next_values = V(s'_t) where s'_t is the true next observation (the final one on truncation, next_obs after the
     last step); inside an episode s'_t is s_{t+1}, so next_values[t] must equal values[t + 1] there.
     lam > 0: GAE over soft TD residuals on V alone ("Can also use GAE-lambda"),
-        delta_t = r_t - alpha_logp_t + gamma (1 - term_t) V(s'_t) - V(s_t),  A_t = delta_t + gamma lam (1 - done_t) A_{t+1},
+        delta_t = r_t - alpha_logp_t + gamma (1 - term_t) V(s'_t) - V(s_t),
+        A_t = delta_t + gamma lam (1 - done_t) A_{t+1},
         and nothing continues past the rollout's last step; q_taken is not used.
     lam = 0: the estimator changes form, as in the authors' code: eq. 5 exactly (the "no GAE" of Fig. 7),
         A_t = q_taken_t - alpha_logp_t - V(s_t), which uses the critics' Q(s_t, a_t) and no reward."""
@@ -386,8 +398,8 @@ class ReplayBuffer:
 # ---------------------------------------------------------------- acting, collecting, evaluating
 def collect_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, device):
     """Algorithm 1 lines 3-9. Returns the on-policy batch D as [T, N, ...] tensors, the observation to continue
-    from, and (return, length, env steps into the rollout) of every episode that ended. With SAME_STEP autoreset each stored
-    transition is a real env step, and s' is the true final observation where an episode ended."""
+    from, and (return, length, env steps into the rollout) of every episode that ended. With SAME_STEP autoreset each
+    stored transition is a real env step, and s' is the true final observation where an episode ended."""
     n = envs.num_envs
     obs_dim, act_dim = next_obs.shape[1], envs.single_action_space.shape[0]
     D = {
@@ -453,7 +465,9 @@ def load_checkpoint(path: str, device):
         ckpt = torch.load(path, map_location=device, weights_only=False)
         saved = Args(**ckpt["args"])
     except Exception as e:  # no such file, not a torch file, or another script's checkpoint
-        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r} as a ppo_plus_continuous.py --save-model file: {e!r}")
+        raise SystemExit(
+            f"error: cannot load --eval-checkpoint {path!r} as a ppo_plus_continuous.py --save-model file: {e!r}"
+        )
     env = make_env(saved.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor = Actor(obs_dim, env.action_space, saved.hidden_size, saved.layer_norm, saved.bounded_actions).to(device)
@@ -510,10 +524,18 @@ def train(args: Args, device):
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, save_code=True)
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
     writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    )
 
     steps_per_env = args.num_steps // args.num_envs
     num_iterations = args.total_timesteps // args.num_steps
@@ -569,8 +591,17 @@ def train(args: Args, device):
                 next_values[cut] = soft_values(critics, actor, D["next_obs"][cut], alpha, args.num_action_samples)
                 alpha_logp = alpha * D["logp"]
                 q_taken = critics(D["obs"], D["actions"]).mean(0)
-                advantages = soft_gae(q_taken, alpha_logp, D["rewards"], values, next_values,
-                                      D["terminations"], D["dones"], args.gamma, args.gae_lambda).reshape(-1)
+                advantages = soft_gae(
+                    q_taken,
+                    alpha_logp,
+                    D["rewards"],
+                    values,
+                    next_values,
+                    D["terminations"],
+                    D["dones"],
+                    args.gamma,
+                    args.gae_lambda,
+                ).reshape(-1)
             timings["advantage"] += time.time() - t0
 
             # ---- actor pass over D (Algorithm 1 lines 16-21), one temperature step per minibatch
@@ -580,7 +611,9 @@ def train(args: Args, device):
                 idx = perm[start : start + args.minibatch_size]
                 mean, log_std = actor(flat["obs"][idx])
                 newlogp = actor.log_prob(mean, log_std, flat["u"][idx])
-                pg_loss, approx_kl, clipfrac = ppo_policy_loss(newlogp, flat["logp"][idx], advantages[idx], args.clip_coef)
+                pg_loss, approx_kl, clipfrac = ppo_policy_loss(
+                    newlogp, flat["logp"][idx], advantages[idx], args.clip_coef
+                )
                 actor_optimizer.zero_grad(set_to_none=True)
                 pg_loss.backward()
                 nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
@@ -600,8 +633,9 @@ def train(args: Args, device):
         # ---- how well the critics fit D after the last critic pass: Q-bar(s_t, a_t) against the soft return
         # G_t = r_t - alpha log pi_t + gamma (1 - term_t) G_{t+1}, bootstrapped from V at cuts (soft GAE at lam = 1)
         with torch.no_grad():
-            soft_return = values + soft_gae(q_taken, alpha_logp, D["rewards"], values, next_values,
-                                            D["terminations"], D["dones"], args.gamma, 1.0)
+            soft_return = values + soft_gae(
+                q_taken, alpha_logp, D["rewards"], values, next_values, D["terminations"], D["dones"], args.gamma, 1.0
+            )
 
         # ---- logging (CleanRL keys), once per update so the hot loops never call .item()
         writer.add_scalar("losses/explained_variance", explained_variance(q_taken, soft_return), global_step)
@@ -633,28 +667,48 @@ def train(args: Args, device):
             writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
             eval_history.append((global_step, float(np.mean(eval_returns))))
             if not args.progress_bar:  # without a bar, one line per evaluation (benchmark.sh's logs)
-                print(f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
-                      f"SPS={int(global_step / (time.time() - start_time))}", flush=True)
+                print(
+                    f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
+                    f"SPS={int(global_step / (time.time() - start_time))}",
+                    flush=True,
+                )
             while next_eval <= global_step:
                 next_eval += args.eval_every
         bar.update(args.num_steps)
-        bar.set_postfix(SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}")
+        bar.set_postfix(
+            SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}"
+        )
     bar.close()
 
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
-        torch.save({"args": asdict(args), "actor": actor.state_dict(), "critics": critics.state_dict(),
-                    "log_alpha": log_alpha.detach(), "global_step": global_step,
-                    "eval_return": float(np.mean(eval_returns))}, model_path)
+        torch.save(
+            {
+                "args": asdict(args),
+                "actor": actor.state_dict(),
+                "critics": critics.state_dict(),
+                "log_alpha": log_alpha.detach(),
+                "global_step": global_step,
+                "eval_return": float(np.mean(eval_returns)),
+            },
+            model_path,
+        )
         print(f"model saved to {model_path}")
     envs.close()
     eval_env.close()
     writer.close()
     if args.track:
         wandb.finish()
-    return SimpleNamespace(run_dir=f"runs/{run_name}", actor=actor, critics=critics, buffer=buffer,
-                           log_alpha=log_alpha, eval_returns=eval_returns, eval_history=eval_history,
-                           global_step=global_step)
+    return SimpleNamespace(
+        run_dir=f"runs/{run_name}",
+        actor=actor,
+        critics=critics,
+        buffer=buffer,
+        log_alpha=log_alpha,
+        eval_returns=eval_returns,
+        eval_history=eval_history,
+        global_step=global_step,
+    )
 
 
 if __name__ == "__main__":

@@ -96,20 +96,30 @@ def check_args(args: Args) -> None:
     problems = [
         (args.num_envs < 1 or args.batch_size < 1, "--num-envs and --batch-size must be positive"),
         # updates start once the env steps before a vector step, iteration * num_envs, exceed --learning-starts
-        ((-(-args.total_timesteps // max(args.num_envs, 1)) - 1) * args.num_envs <= args.learning_starts,
-         f"--total-timesteps {args.total_timesteps} must exceed --learning-starts {args.learning_starts}: no update would run"),
+        (
+            (-(-args.total_timesteps // max(args.num_envs, 1)) - 1) * args.num_envs <= args.learning_starts,
+            f"--total-timesteps {args.total_timesteps} must exceed --learning-starts {args.learning_starts}: "
+            "no update would run",
+        ),
         (args.learning_starts < 0, "--learning-starts must be non-negative"),
-        (args.buffer_size < max(args.batch_size, args.num_envs),
-         f"--buffer-size {args.buffer_size} must hold one batch (--batch-size {args.batch_size}) and one row per env"),
+        (
+            args.buffer_size < max(args.batch_size, args.num_envs),
+            f"--buffer-size {args.buffer_size} must hold one batch (--batch-size {args.batch_size}) "
+            "and one row per env",
+        ),
         (args.hidden_size < 1, "--hidden-size must be positive"),
-        (args.policy_frequency < 1 or args.target_network_frequency < 1,
-         "--policy-frequency and --target-network-frequency must be at least 1"),
+        (
+            args.policy_frequency < 1 or args.target_network_frequency < 1,
+            "--policy-frequency and --target-network-frequency must be at least 1",
+        ),
         (not 0.0 < args.tau <= 1.0, "--tau must lie in (0, 1]"),
         (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
         (args.alpha < 0, "--alpha must be non-negative"),
         (args.threads is not None and args.threads < 1, "--threads must be at least 1"),
-        (args.eval_every < 1 or args.eval_episodes < 1 or args.log_every < 1,
-         "--eval-every, --eval-episodes and --log-every must be positive"),
+        (
+            args.eval_every < 1 or args.eval_episodes < 1 or args.log_every < 1,
+            "--eval-every, --eval-episodes and --log-every must be positive",
+        ),
     ]
     for failed, message in problems:
         if failed:
@@ -128,7 +138,9 @@ def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
     except gym.error.Error as e:
         raise SystemExit(f"error: cannot make --env-id {env_id!r}: {e}")
     if not isinstance(env.action_space, gym.spaces.Box):
-        raise SystemExit(f"error: {env_id} has a {type(env.action_space).__name__} action space; SAC needs a continuous Box")
+        raise SystemExit(
+            f"error: {env_id} has a {type(env.action_space).__name__} action space; SAC needs a continuous Box"
+        )
     if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
         raise SystemExit(f"error: {env_id} has unbounded actions; SAC rescales tanh actions to finite Box bounds")
     if isinstance(env.observation_space, gym.spaces.Dict):
@@ -281,7 +293,11 @@ class ReplayBuffer:
     def add(self, obs, actions, rewards, next_obs, terminations):
         """One row per env; numpy arrays or tensors."""
         n = len(obs)  # a slice unless the rows wrap around: index_put with an index tensor costs more
-        idx = slice(self.pos, self.pos + n) if self.pos + n <= self.capacity else torch.arange(self.pos, self.pos + n) % self.capacity
+        idx = (
+            slice(self.pos, self.pos + n)
+            if self.pos + n <= self.capacity
+            else torch.arange(self.pos, self.pos + n) % self.capacity
+        )
         for store, value in zip(self.fields(), (obs, actions, rewards, next_obs, terminations)):
             store[idx] = torch.as_tensor(np.asarray(value, dtype=np.float32)).to(store.device)
         self.pos = (self.pos + n) % self.capacity
@@ -305,7 +321,11 @@ def make_learner(obs_dim: int, action_space: gym.spaces.Box, args: Args, device)
     # log alpha starts at 0 (alpha = 1) and is tuned with the critics' learning rate, as CleanRL
     log_alpha = torch.zeros(1, device=device, requires_grad=args.autotune)
     return SimpleNamespace(
-        actor=actor, qf=qf, qf_target=qf_target, log_alpha=log_alpha, autotune=args.autotune,
+        actor=actor,
+        qf=qf,
+        qf_target=qf_target,
+        log_alpha=log_alpha,
+        autotune=args.autotune,
         target_entropy=-args.target_entropy_scale * act_dim,
         alpha=log_alpha.detach().exp() if args.autotune else torch.tensor(args.alpha, device=device),
         q_optimizer=optim.Adam(qf.parameters(), lr=args.q_lr, **fused),
@@ -413,7 +433,9 @@ def load_checkpoint(path: str, device):
         ckpt = torch.load(path, map_location=device, weights_only=False)
         saved = Args(**ckpt["args"])
     except Exception as e:  # no such file, not a torch file, or another script's checkpoint
-        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r} as a sac_continuous.py --save-model file: {e!r}")
+        raise SystemExit(
+            f"error: cannot load --eval-checkpoint {path!r} as a sac_continuous.py --save-model file: {e!r}"
+        )
     env = make_env(saved.env_id)
     learner = make_learner(env.observation_space.shape[0], env.action_space, saved, device)
     for name in ("actor", "qf", "qf_target"):
@@ -472,10 +494,18 @@ def train(args: Args, device):
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, save_code=True)
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
     writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    )
 
     num_iterations = -(-args.total_timesteps // args.num_envs)
     next_eval, eval_returns, eval_history = args.eval_every, [], []
@@ -501,8 +531,13 @@ def train(args: Args, device):
             if learn_start is None:
                 learn_start = (time.time(), global_step)
             # the actor's and the temperature's last losses stay in `out` between their delayed updates
-            out |= update(learner, buffer.sample(args.batch_size), iteration % args.policy_frequency == 0,
-                          iteration % args.target_network_frequency == 0, args)
+            out |= update(
+                learner,
+                buffer.sample(args.batch_size),
+                iteration % args.policy_frequency == 0,
+                iteration % args.target_network_frequency == 0,
+                args,
+            )
 
         done_steps = global_step + args.num_envs
         if iteration % args.log_every == 0 and "qf_losses" in out:
@@ -511,11 +546,15 @@ def train(args: Args, device):
             sps = int(done_steps / (time.time() - start_time))
             writer.add_scalar("charts/SPS", sps, global_step)
             if learn_start is not None and global_step > learn_start[1]:
-                writer.add_scalar("charts/SPS_after_warmup",
-                                  int((global_step - learn_start[1]) / (time.time() - learn_start[0])), global_step)
+                writer.add_scalar(
+                    "charts/SPS_after_warmup",
+                    int((global_step - learn_start[1]) / (time.time() - learn_start[0])),
+                    global_step,
+                )
             bar.update(done_steps - bar.n)
-            bar.set_postfix(SPS=sps, ret=f"{last_return:.1f}",
-                            eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}")
+            bar.set_postfix(
+                SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}"
+            )
 
         # ---- deterministic evaluation on a separate env (the PPO+ protocol)
         if done_steps >= next_eval or iteration == num_iterations - 1:
@@ -524,26 +563,43 @@ def train(args: Args, device):
             writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), done_steps)
             eval_history.append((done_steps, float(np.mean(eval_returns))))
             if not args.progress_bar:  # without a bar, one line per evaluation (benchmark.sh's logs)
-                print(f"global_step={done_steps} eval/episodic_return={np.mean(eval_returns):.2f} "
-                      f"SPS={int(done_steps / (time.time() - start_time))}", flush=True)
+                print(
+                    f"global_step={done_steps} eval/episodic_return={np.mean(eval_returns):.2f} "
+                    f"SPS={int(done_steps / (time.time() - start_time))}",
+                    flush=True,
+                )
             while next_eval <= done_steps:
                 next_eval += args.eval_every
     bar.close()
 
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
-        torch.save({"args": asdict(args), "actor": actor.state_dict(), "qf": learner.qf.state_dict(),
-                    "qf_target": learner.qf_target.state_dict(), "log_alpha": learner.log_alpha.detach(),
-                    "global_step": num_iterations * args.num_envs, "eval_return": float(np.mean(eval_returns))},
-                   model_path)
+        torch.save(
+            {
+                "args": asdict(args),
+                "actor": actor.state_dict(),
+                "qf": learner.qf.state_dict(),
+                "qf_target": learner.qf_target.state_dict(),
+                "log_alpha": learner.log_alpha.detach(),
+                "global_step": num_iterations * args.num_envs,
+                "eval_return": float(np.mean(eval_returns)),
+            },
+            model_path,
+        )
         print(f"model saved to {model_path}")
     envs.close()
     eval_env.close()
     writer.close()
     if args.track:
         wandb.finish()
-    return SimpleNamespace(run_dir=f"runs/{run_name}", learner=learner, actor=actor, buffer=buffer,
-                           eval_returns=eval_returns, eval_history=eval_history)
+    return SimpleNamespace(
+        run_dir=f"runs/{run_name}",
+        learner=learner,
+        actor=actor,
+        buffer=buffer,
+        eval_returns=eval_returns,
+        eval_history=eval_history,
+    )
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
-# TRPO for continuous control: the trust-region baseline of "Revisiting Proximal Policy Optimization" (§2.3, eqs. 3-4),
-# after Schulman et al. 2015 and sb3-contrib's TRPO (sb3_contrib/trpo/trpo.py) with rl-baselines3-zoo's MuJoCo settings;
-# --config paper is the paper's TRPO: CleanRL PR 435's trpo_continuous_action.py (commit 9bb4216f) with the values of the
-# authors' launcher (kallel-mahdi/supersac run_experiments.py, commit 8f3bff1d), its line-search bug fixed (see CONFIGS).
+# TRPO for continuous control: the trust-region baseline of "Revisiting Proximal Policy Optimization" (§2.3,
+# eqs. 3-4), after Schulman et al. 2015 and sb3-contrib's TRPO (sb3_contrib/trpo/trpo.py) with rl-baselines3-zoo's
+# MuJoCo settings; --config paper is the paper's TRPO: CleanRL PR 435's trpo_continuous_action.py (commit 9bb4216f)
+# with the values of the authors' launcher (kallel-mahdi/supersac run_experiments.py, commit 8f3bff1d), its
+# line-search bug fixed (see CONFIGS).
 # CleanRL-style single file: it shares no code with the other scripts. Usage, flags and what is logged: README.md.
 import math
 import os
@@ -75,7 +76,7 @@ class Args:
     line_search_steps: int = 10
     """the most backtracking steps of the line search (sb3: line_search_max_iter 10)"""
     line_search_shrink: float = 0.8
-    """the factor by which each backtracking step shrinks the step (sb3: line_search_shrinking_factor 0.8; paper: 0.5)"""
+    """the factor each backtracking step shrinks the step by (sb3: line_search_shrinking_factor 0.8; paper: 0.5)"""
     learning_rate: float = 1e-3
     """the Adam learning rate of the value network (zoo: 1e-3; paper: 3e-4, the launcher's)"""
     anneal_lr: bool = False
@@ -105,7 +106,7 @@ class Args:
     clip_reward: float = 10.0
     """the bound on scaled rewards (VecNormalize's clip_reward)"""
     norm_adv: bool = True
-    """advantages to zero mean and unit std, over the rollout (sb3) or, with --policy-per-minibatch, per minibatch (PR)"""
+    """advantages to zero mean and unit std over the rollout (sb3), or per minibatch with --policy-per-minibatch (PR)"""
     eval_every: int = 20000
     """evaluate the deterministic policy every this many env steps"""
     eval_episodes: int = 10
@@ -132,9 +133,20 @@ class Args:
 # observation and reward normalisation clipped at 10, damping 0.1, 10 line-search steps) is the same in both configs.
 CONFIGS = {
     "zoo": {},
-    "paper": dict(num_envs=1, num_steps=5120, minibatch_size=160, vf_epochs=10, learning_rate=3e-4, anneal_lr=True,
-                  adam_eps=1e-5, max_grad_norm=0.5, cg_iters=10, line_search_shrink=0.5, policy_per_minibatch=True,
-                  kl_early_stop=True),
+    "paper": dict(
+        num_envs=1,
+        num_steps=5120,
+        minibatch_size=160,
+        vf_epochs=10,
+        learning_rate=3e-4,
+        anneal_lr=True,
+        adam_eps=1e-5,
+        max_grad_norm=0.5,
+        cg_iters=10,
+        line_search_shrink=0.5,
+        policy_per_minibatch=True,
+        kl_early_stop=True,
+    ),
 }
 
 
@@ -148,22 +160,30 @@ def parse_args(argv=None) -> Args:
 def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is built."""
     problems = [
-        (args.num_envs < 1 or args.minibatch_size < 1 or args.num_steps < 1,
-         "--num-envs, --minibatch-size and --num-steps must be positive"),
+        (
+            args.num_envs < 1 or args.minibatch_size < 1 or args.num_steps < 1,
+            "--num-envs, --minibatch-size and --num-steps must be positive",
+        ),
         (args.norm_adv and args.num_steps < 2, "--norm-adv needs --num-steps 2 or more (the std of one sample)"),
-        (args.norm_adv and args.policy_per_minibatch and args.minibatch_size < 2,
-         "--norm-adv with --policy-per-minibatch needs --minibatch-size 2 or more (the std of one sample)"),
+        (
+            args.norm_adv and args.policy_per_minibatch and args.minibatch_size < 2,
+            "--norm-adv with --policy-per-minibatch needs --minibatch-size 2 or more (the std of one sample)",
+        ),
         (args.kl_early_stop and not args.policy_per_minibatch, "--kl-early-stop needs --policy-per-minibatch"),
         (not (args.learning_rate > 0 and args.adam_eps > 0), "--learning-rate and --adam-eps must be positive"),
         (args.max_grad_norm is not None and not args.max_grad_norm > 0, "--max-grad-norm must be positive"),
         (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
         (args.num_steps % max(args.num_envs, 1) != 0, "--num-steps must be divisible by --num-envs"),
-        (args.num_steps % max(args.minibatch_size, 1) != 0,
-         f"--num-steps {args.num_steps} is not divisible into minibatches of --minibatch-size {args.minibatch_size}"),
+        (
+            args.num_steps % max(args.minibatch_size, 1) != 0,
+            f"--num-steps {args.num_steps} is not divisible into minibatches of --minibatch-size {args.minibatch_size}",
+        ),
         (not args.target_kl > 0, "--target-kl must be positive"),
         (args.cg_damping < 0, "--cg-damping must be non-negative"),
-        (args.cg_iters < 1 or args.line_search_steps < 1 or args.vf_epochs < 1,
-         "--cg-iters, --line-search-steps and --vf-epochs must be at least 1"),
+        (
+            args.cg_iters < 1 or args.line_search_steps < 1 or args.vf_epochs < 1,
+            "--cg-iters, --line-search-steps and --vf-epochs must be at least 1",
+        ),
         (not 0.0 < args.line_search_shrink < 1.0, "--line-search-shrink must lie in (0, 1)"),
         (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
         (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
@@ -188,7 +208,9 @@ def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
     except gym.error.Error as e:
         raise SystemExit(f"error: cannot make --env-id {env_id!r}: {e}")
     if not isinstance(env.action_space, gym.spaces.Box):
-        raise SystemExit(f"error: {env_id} has a {type(env.action_space).__name__} action space; TRPO needs a continuous Box")
+        raise SystemExit(
+            f"error: {env_id} has a {type(env.action_space).__name__} action space; TRPO needs a continuous Box"
+        )
     if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
         raise SystemExit(f"error: {env_id} has unbounded actions; TRPO rescales actions to finite Box bounds")
     if isinstance(env.observation_space, gym.spaces.Dict):
@@ -225,12 +247,22 @@ class RunningMeanStd:
 
 
 class Normalizer:
-    """sb3's VecNormalize for the training envs: observations (x - mean) / sqrt(var + eps) clipped to +-clip_obs, and
-    rewards divided by the running std of each env's discounted return R_t = gamma R_{t-1} + r_t (reset at episode ends),
-    clipped to +-clip_reward. Its statistics are part of the saved model; update=False uses them frozen (evaluation)."""
+    """sb3's VecNormalize for the training envs: observations (x - mean) / sqrt(var + eps) clipped to +-clip_obs,
+    and rewards divided by the running std of each env's discounted return R_t = gamma R_{t-1} + r_t (reset at
+    episode ends), clipped to +-clip_reward. Its statistics are part of the saved model; update=False uses them
+    frozen (evaluation)."""
 
-    def __init__(self, obs_dim: int, num_envs: int, gamma: float, norm_obs: bool = True, norm_reward: bool = True,
-                 clip_obs: float = 10.0, clip_reward: float = 10.0, epsilon: float = 1e-8):
+    def __init__(
+        self,
+        obs_dim: int,
+        num_envs: int,
+        gamma: float,
+        norm_obs: bool = True,
+        norm_reward: bool = True,
+        clip_obs: float = 10.0,
+        clip_reward: float = 10.0,
+        epsilon: float = 1e-8,
+    ):
         self.norm_obs, self.norm_reward, self.gamma = norm_obs, norm_reward, gamma
         self.clip_obs, self.clip_reward, self.epsilon = clip_obs, clip_reward, epsilon
         self.obs_rms, self.ret_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())
@@ -256,8 +288,11 @@ class Normalizer:
         return scaled.astype(np.float32)
 
     def state_dict(self) -> dict:
-        return {f"{name}_{field}": getattr(getattr(self, name), field)
-                for name in ("obs_rms", "ret_rms") for field in ("mean", "var", "count")} | {"returns": self.returns}
+        return {
+            f"{name}_{field}": getattr(getattr(self, name), field)
+            for name in ("obs_rms", "ret_rms")
+            for field in ("mean", "var", "count")
+        } | {"returns": self.returns}
 
     def load_state_dict(self, state: dict) -> None:
         for key, value in state.items():
@@ -272,7 +307,11 @@ class Normalizer:
 def mlp(fan_in: int, fan_out: int, hidden: int, out_std: float) -> nn.Sequential:
     """fan_in -> hidden -> hidden -> fan_out with tanh activations, orthogonal init (sb3's ortho_init)."""
     layers = []
-    for size_in, size_out, std in ((fan_in, hidden, math.sqrt(2)), (hidden, hidden, math.sqrt(2)), (hidden, fan_out, out_std)):
+    for size_in, size_out, std in (
+        (fan_in, hidden, math.sqrt(2)),
+        (hidden, hidden, math.sqrt(2)),
+        (hidden, fan_out, out_std),
+    ):
         layer = nn.Linear(size_in, size_out)
         nn.init.orthogonal_(layer.weight, std)
         nn.init.zeros_(layer.bias)
@@ -328,7 +367,12 @@ def gaussian_log_prob(mean, log_std, u) -> torch.Tensor:
 def mean_kl(p_mean, p_log_std, q_mean, q_log_std) -> torch.Tensor:
     """E_s[KL(p || q)] of diagonal Gaussians, summed over action dims, averaged over the states (eq. 4 with p = pi',
     q = pi): log(sigma_q / sigma_p) + (sigma_p^2 + (mu_p - mu_q)^2) / (2 sigma_q^2) - 1/2."""
-    kl = q_log_std - p_log_std + (torch.exp(2 * p_log_std) + (p_mean - q_mean).pow(2)) / (2 * torch.exp(2 * q_log_std)) - 0.5
+    kl = (
+        q_log_std
+        - p_log_std
+        + (torch.exp(2 * p_log_std) + (p_mean - q_mean).pow(2)) / (2 * torch.exp(2 * q_log_std))
+        - 0.5
+    )
     return kl.sum(-1).mean()
 
 
@@ -370,8 +414,18 @@ def fisher_vector_product(actor: Actor, obs: torch.Tensor, damping: float) -> Ca
     return lambda v: flat_grad(grad_kl @ v, params, retain_graph=True) + damping * v
 
 
-def trpo_step(actor: Actor, obs, u, oldlogp, advantages, max_kl: float, damping: float, cg_iters: int,
-              line_search_steps: int, line_search_shrink: float) -> dict:
+def trpo_step(
+    actor: Actor,
+    obs,
+    u,
+    oldlogp,
+    advantages,
+    max_kl: float,
+    damping: float,
+    cg_iters: int,
+    line_search_steps: int,
+    line_search_shrink: float,
+) -> dict:
     """One natural-gradient trust-region step on a fixed batch, in place on the actor's parameters:
     g = grad of the surrogate (eq. 3), x ~ (F + damping I)^-1 g by CG, full step sqrt(2 delta / x^T (F + damping I) x) x
     (the step on which the damped quadratic model of the KL reaches delta, eq. 4, as sb3; the undamped model then
@@ -397,8 +451,15 @@ def trpo_step(actor: Actor, obs, u, oldlogp, advantages, max_kl: float, damping:
     with torch.no_grad():
         logratio = newlogp - oldlogp
         approx_kl = (logratio.exp() - 1 - logratio).mean().item()
-    info = dict(kl=0.0, improvement=0.0, steps=0, accepted=False, objective=objective.item(), full_step_kl=0.0,
-                approx_kl=approx_kl)
+    info = dict(
+        kl=0.0,
+        improvement=0.0,
+        steps=0,
+        accepted=False,
+        objective=objective.item(),
+        full_step_kl=0.0,
+        approx_kl=approx_kl,
+    )
     if not (math.isfinite(xFx) and xFx > 0):  # g = 0 (e.g. all advantages 0): no direction to step in
         return info
     full_step = math.sqrt(2 * max_kl / xFx) * x
@@ -408,7 +469,9 @@ def trpo_step(actor: Actor, obs, u, oldlogp, advantages, max_kl: float, damping:
             vector_to_parameters(theta_old + line_search_shrink**k * full_step, params)
             new_mean, new_log_std = actor(obs)
             kl = mean_kl(new_mean, new_log_std, old_mean, old_log_std).item()
-            improvement = (surrogate(gaussian_log_prob(new_mean, new_log_std, u), oldlogp, advantages) - objective).item()
+            improvement = (
+                surrogate(gaussian_log_prob(new_mean, new_log_std, u), oldlogp, advantages) - objective
+            ).item()
             if k == 0:
                 info["full_step_kl"] = kl
             if kl <= max_kl and improvement > 0:
@@ -446,8 +509,16 @@ def normalized(x: torch.Tensor) -> torch.Tensor:
     return (x - x.mean()) / (x.std() + 1e-8)
 
 
-def train_value(critic: Critic, optimizer, obs, returns, epochs: int, minibatch_size: int,
-                max_grad_norm: Optional[float] = None, policy_step: Optional[Callable[[torch.Tensor], bool]] = None):
+def train_value(
+    critic: Critic,
+    optimizer,
+    obs,
+    returns,
+    epochs: int,
+    minibatch_size: int,
+    max_grad_norm: Optional[float] = None,
+    policy_step: Optional[Callable[[torch.Tensor], bool]] = None,
+):
     """Adam on the MSE to the GAE returns A_t + V(s_t), `epochs` shuffled passes of minibatches (sb3's critic update),
     the gradient norm clipped to max_grad_norm as the PR's of 0.5 MSE. policy_step(idx), where given, follows each
     minibatch's Adam step (the PR's loop, L347-386); once it returns True for an epoch's last minibatch, no further
@@ -541,8 +612,9 @@ def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device):
     """Actor, critic and normaliser of a run with these args."""
     actor = Actor(obs_dim, action_space, args.hidden_size, args.log_std_init).to(device)
     critic = Critic(obs_dim, args.hidden_size).to(device)
-    normalizer = Normalizer(obs_dim, args.num_envs, args.gamma, args.norm_obs, args.norm_reward,
-                            args.clip_obs, args.clip_reward)
+    normalizer = Normalizer(
+        obs_dim, args.num_envs, args.gamma, args.norm_obs, args.norm_reward, args.clip_obs, args.clip_reward
+    )
     return actor, critic, normalizer
 
 
@@ -552,7 +624,9 @@ def load_checkpoint(path: str, device):
         ckpt = torch.load(path, map_location=device, weights_only=False)
         saved = Args(**ckpt["args"])
     except Exception as e:  # no such file, not a torch file, or another script's checkpoint
-        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r} as a trpo_continuous.py --save-model file: {e!r}")
+        raise SystemExit(
+            f"error: cannot load --eval-checkpoint {path!r} as a trpo_continuous.py --save-model file: {e!r}"
+        )
     env = make_env(saved.env_id)
     actor, critic, normalizer = build(saved, env.observation_space.shape[0], env.action_space, device)
     env.close()
@@ -593,10 +667,18 @@ def train(args: Args, device):
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, save_code=True)
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
     writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    )
 
     steps_per_env = args.num_steps // args.num_envs
     num_iterations = args.total_timesteps // args.num_steps
@@ -625,7 +707,9 @@ def train(args: Args, device):
         t0 = time.time()
         with torch.no_grad():
             values, next_values = bootstrap_values(critic, D["obs"], D["next_obs"], D["terminations"], D["dones"])
-            advantages = gae(D["rewards"], values, next_values, D["terminations"], D["dones"], args.gamma, args.gae_lambda)
+            advantages = gae(
+                D["rewards"], values, next_values, D["terminations"], D["dones"], args.gamma, args.gae_lambda
+            )
             returns = (advantages + values).reshape(-1)
         flat = {k: D[k].reshape(args.num_steps, *D[k].shape[2:]) for k in ("obs", "u", "logp")}
         adv = advantages.reshape(-1)
@@ -645,9 +729,16 @@ def train(args: Args, device):
             policy_step()
         t_policy = time.time() - t0
         t0 = time.time()
-        value_loss, value_steps = train_value(critic, critic_optimizer, flat["obs"], returns, args.vf_epochs,
-                                              args.minibatch_size, args.max_grad_norm,
-                                              policy_step if args.policy_per_minibatch else None)
+        value_loss, value_steps = train_value(
+            critic,
+            critic_optimizer,
+            flat["obs"],
+            returns,
+            args.vf_epochs,
+            args.minibatch_size,
+            args.max_grad_norm,
+            policy_step if args.policy_per_minibatch else None,
+        )
         t_value = time.time() - t0  # with --policy-per-minibatch: the policy steps included
         info = {k: float(np.mean([i[k] for i in infos])) for k in infos[0]}  # the mean over this update's steps
         rejected += sum(not i["accepted"] for i in infos)
@@ -666,8 +757,11 @@ def train(args: Args, device):
         writer.add_scalar("losses/policy_objective", info["objective"], global_step)
         writer.add_scalar("losses/value_loss", value_loss, global_step)
         writer.add_scalar("losses/std", actor.log_std.exp().mean().item(), global_step)
-        writer.add_scalar("losses/explained_variance",
-                          (1 - (returns - values.reshape(-1)).var() / returns.var().clamp_min(1e-8)).item(), global_step)
+        writer.add_scalar(
+            "losses/explained_variance",
+            (1 - (returns - values.reshape(-1)).var() / returns.var().clamp_min(1e-8)).item(),
+            global_step,
+        )
         writer.add_scalar("losses/advantage_std", advantages.std().item(), global_step)
         writer.add_scalar("time/rollout_s", t_rollout, global_step)
         writer.add_scalar("time/policy_s", t_policy, global_step)
@@ -682,27 +776,47 @@ def train(args: Args, device):
             writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
             eval_history.append((global_step, float(np.mean(eval_returns))))
             if not args.progress_bar:  # without a bar, one line per evaluation (benchmark.sh's logs)
-                print(f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
-                      f"SPS={int(global_step / (time.time() - start_time))}", flush=True)
+                print(
+                    f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
+                    f"SPS={int(global_step / (time.time() - start_time))}",
+                    flush=True,
+                )
             while next_eval <= global_step:
                 next_eval += args.eval_every
         bar.update(args.num_steps)
-        bar.set_postfix(SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}")
+        bar.set_postfix(
+            SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}"
+        )
     bar.close()
 
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
-        torch.save({"args": asdict(args), "actor": actor.state_dict(), "critic": critic.state_dict(),
-                    "normalizer": normalizer.state_dict(), "global_step": global_step,
-                    "eval_return": float(np.mean(eval_returns))}, model_path)
+        torch.save(
+            {
+                "args": asdict(args),
+                "actor": actor.state_dict(),
+                "critic": critic.state_dict(),
+                "normalizer": normalizer.state_dict(),
+                "global_step": global_step,
+                "eval_return": float(np.mean(eval_returns)),
+            },
+            model_path,
+        )
         print(f"model saved to {model_path}")
     envs.close()
     eval_env.close()
     writer.close()
     if args.track:
         wandb.finish()
-    return SimpleNamespace(run_dir=f"runs/{run_name}", actor=actor, critic=critic, normalizer=normalizer,
-                           eval_returns=eval_returns, eval_history=eval_history, global_step=global_step)
+    return SimpleNamespace(
+        run_dir=f"runs/{run_name}",
+        actor=actor,
+        critic=critic,
+        normalizer=normalizer,
+        eval_returns=eval_returns,
+        eval_history=eval_history,
+        global_step=global_step,
+    )
 
 
 if __name__ == "__main__":

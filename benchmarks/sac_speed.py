@@ -11,6 +11,7 @@ process; each timed run starts from the same initial weights after its own --war
 
     OMP_NUM_THREADS=2 python benchmarks/sac_speed.py --steps 1000 --threads 2 --repeats 3
 """
+
 import sys
 import time
 from dataclasses import dataclass
@@ -46,8 +47,9 @@ class BenchArgs:
 
 # ---------------------------------------------------------------- (a) the plain CleanRL-shaped update
 def soft_q_network(obs_dim: int, act_dim: int, hidden: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(obs_dim + act_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                         nn.Linear(hidden, 1))
+    return nn.Sequential(
+        nn.Linear(obs_dim + act_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1)
+    )
 
 
 class PlainActor(sac.Actor):
@@ -79,8 +81,14 @@ def plain_learner(obs_dim: int, action_space, args: sac.Args) -> SimpleNamespace
     actor = PlainActor(obs_dim, action_space, args.hidden_size)
     log_alpha = torch.zeros(1, requires_grad=True)
     return SimpleNamespace(
-        actor=actor, qf1=qfs[0], qf2=qfs[1], qf1_target=qfs[2], qf2_target=qfs[3], log_alpha=log_alpha,
-        alpha=log_alpha.exp().item(), target_entropy=-float(act_dim),
+        actor=actor,
+        qf1=qfs[0],
+        qf2=qfs[1],
+        qf1_target=qfs[2],
+        qf2_target=qfs[3],
+        log_alpha=log_alpha,
+        alpha=log_alpha.exp().item(),
+        target_entropy=-float(act_dim),
         q_optimizer=optim.Adam(list(qfs[0].parameters()) + list(qfs[1].parameters()), lr=args.q_lr),
         actor_optimizer=optim.Adam(list(actor.parameters()), lr=args.policy_lr),
         a_optimizer=optim.Adam([log_alpha], lr=args.q_lr),
@@ -90,7 +98,10 @@ def plain_learner(obs_dim: int, action_space, args: sac.Args) -> SimpleNamespace
 def plain_update(P: SimpleNamespace, batch, update_policy: bool, update_target: bool, args: sac.Args) -> None:
     """The body of CleanRL's training step, line for line."""
     obs, actions, rewards, next_obs, dones = batch
-    qf = lambda net, o, a: net(torch.cat([o, a], 1))
+
+    def qf(net, o, a):
+        return net(torch.cat([o, a], 1))
+
     with torch.no_grad():
         next_state_actions, next_state_log_pi = plain_get_action(P.actor, next_obs)
         qf1_next_target = qf(P.qf1_target, next_obs, next_state_actions).view(-1)
@@ -150,15 +161,18 @@ class NumpyReplayBuffer:
         self.dones = np.zeros(capacity, np.float32)
 
     def add(self, obs, actions, rewards, next_obs, dones):
-        for store, value in zip((self.obs, self.actions, self.rewards, self.next_obs, self.dones),
-                                (obs, actions, rewards, next_obs, dones)):
+        for store, value in zip(
+            (self.obs, self.actions, self.rewards, self.next_obs, self.dones), (obs, actions, rewards, next_obs, dones)
+        ):
             store[self.pos] = np.array(value).copy()[0]
         self.pos = (self.pos + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def sample(self, batch_size: int):
         idx = np.random.randint(0, self.size, size=batch_size)
-        return tuple(torch.tensor(store[idx]) for store in (self.obs, self.actions, self.rewards, self.next_obs, self.dones))
+        return tuple(
+            torch.tensor(store[idx]) for store in (self.obs, self.actions, self.rewards, self.next_obs, self.dones)
+        )
 
 
 # ---------------------------------------------------------------- the timed loop
@@ -220,8 +234,10 @@ def main(argv=None):
     init = plain_learner(envs.single_observation_space.shape[0], envs.single_action_space, args)
     envs.close()
     sps = {"plain": [], "fast": []}
-    print(f"{bench.env_id}: {bench.steps} steps after {bench.warmup_steps} warm-up steps, "
-          f"torch threads {torch.get_num_threads()}, batch {args.batch_size}, hidden {args.hidden_size}")
+    print(
+        f"{bench.env_id}: {bench.steps} steps after {bench.warmup_steps} warm-up steps, "
+        f"torch threads {torch.get_num_threads()}, batch {args.batch_size}, hidden {args.hidden_size}"
+    )
     for r in range(bench.repeats):
         for variant in ("plain", "fast") if r % 2 == 0 else ("fast", "plain"):
             sps[variant].append(run(variant, bench, args, init))

@@ -33,8 +33,11 @@ def read_scalars(run_dir) -> dict:
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "slurm: starts a one-node Slurm on localhost (installs Debian's slurm-wlm as root "
-                            "where it is missing); deselect with -m 'not slurm'")
+    config.addinivalue_line(
+        "markers",
+        "slurm: starts a one-node Slurm on localhost (installs Debian's slurm-wlm as root "
+        "where it is missing); deselect with -m 'not slurm'",
+    )
 
 
 # ---- benchmark.sh, with the real interpreter or a stand-in
@@ -60,7 +63,8 @@ val = lambda flag: argv[argv.index(flag) + 1]
 record = lambda **kw: open(os.environ["FAKE_RECORD"], "a").write(json.dumps(dict(pid=os.getpid(), **kw)) + "\\n")
 start = time.time()
 record(event="start", argv=argv, omp=os.environ.get("OMP_NUM_THREADS"), cwd=os.getcwd(), time=start)
-os.makedirs(f"runs/{{val('--env-id').replace('/', '_')}}__{{val('--exp-name')}}__{{val('--seed')}}__{{int(start * 1e6)}}")
+env = val('--env-id').replace('/', '_')
+os.makedirs(f"runs/{{env}}__{{val('--exp-name')}}__{{val('--seed')}}__{{int(start * 1e6)}}")
 time.sleep(float(os.environ.get("FAKE_SLEEP", "0.4")))
 record(event="end", time=time.time())
 sys.exit(int(os.environ.get("FAKE_EXIT", "0")))
@@ -131,7 +135,10 @@ def assert_same_seed_gives_identical_metrics(run, tmp_path, monkeypatch, *flags)
         (tmp_path / str(k)).mkdir()
         monkeypatch.chdir(tmp_path / str(k))
         runs.append(read_scalars(tmp_path / str(k) / run(*flags).run_dir))
-    timing = lambda tag: tag.startswith("charts/SPS") or tag.startswith("time/")
+
+    def timing(tag):
+        return tag.startswith("charts/SPS") or tag.startswith("time/")
+
     a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
     assert a.keys() == b.keys() and len(a) > 10
     assert a == b
@@ -184,7 +191,9 @@ def record_env_steps(monkeypatch):
 
     def install(script, max_episode_steps: int = 6):
         real_make, real_make_env = gym.make, script.make_env
-        monkeypatch.setattr(gym, "make", lambda env_id, **kw: real_make(env_id, max_episode_steps=max_episode_steps, **kw))
+        monkeypatch.setattr(
+            gym, "make", lambda env_id, **kw: real_make(env_id, max_episode_steps=max_episode_steps, **kw)
+        )
         monkeypatch.setattr(script, "make_env", lambda env_id, render_mode=None: Recorder(real_make_env(env_id)))
         Recorder.steps = []
         return Recorder.steps

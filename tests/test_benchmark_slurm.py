@@ -1,6 +1,7 @@
 """benchmark.sh --slurm: the job array it writes and submits, its tasks run as local runs are, resubmissions, the
 queue check, bad input (with stand-ins for sbatch, squeue and scontrol); then a real one-node Slurm running a tiny
 sweep."""
+
 import os
 import re
 import shlex
@@ -14,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import BENCH, PY, ROOT, bench, commands, fake_env, read_records, read_scalars
 
 ENV = "InvertedPendulum-v5"
@@ -45,22 +45,30 @@ def slurm_stand_ins(tmp_path):
     scontrol (prints FAKE_SCONTROL)."""
     bin_dir, calls = tmp_path / "bin", tmp_path / "sbatch-calls"
     bin_dir.mkdir()
-    fake_tool(bin_dir, "sbatch", f"""
+    fake_tool(
+        bin_dir,
+        "sbatch",
+        f"""
 if [ -n "$FAKE_SBATCH_FAIL" ]; then echo "sbatch: error: $FAKE_SBATCH_FAIL" >&2; exit 1; fi
 echo "$@" >> {calls}; for a in "$@"; do last="$a"; done; cp "$last" {calls}.script
 echo "sbatch: warning: a warning" >&2; echo "4242;cluster"
-""")
+""",
+    )
     fake_tool(bin_dir, "squeue", f'echo "$@" >> {bin_dir}/squeue-calls; printf "%b" "$FAKE_SQUEUE"\n')
     fake_tool(bin_dir, "scontrol", 'printf "%b" "$FAKE_SCONTROL"\n')
-    env = dict(without_slurm_settings(os.environ), PATH=f"{bin_dir}:{os.environ['PATH']}", PYTHON=PY,
-               FAKE_BIN=str(bin_dir))
+    env = dict(
+        without_slurm_settings(os.environ), PATH=f"{bin_dir}:{os.environ['PATH']}", PYTHON=PY, FAKE_BIN=str(bin_dir)
+    )
     return env, calls
 
 
 def submission(out: Path, job=None) -> Path:
     """The submission folder under out/slurm: the only one, or the one of Slurm job `job`."""
-    folders = [f for f in (out / "slurm").iterdir()
-               if job is None or (f / "job_id").is_file() and (f / "job_id").read_text() == f"{job}\n"]
+    folders = [
+        f
+        for f in (out / "slurm").iterdir()
+        if job is None or (f / "job_id").is_file() and (f / "job_id").read_text() == f"{job}\n"
+    ]
     (folder,) = folders
     return folder
 
@@ -76,16 +84,49 @@ def sbatch_lines(folder: Path):
 def test_dry_run_writes_the_array_script_and_its_manifest_and_submits_nothing(tmp_path, slurm_stand_ins):
     env, calls = slurm_stand_ins
     out = tmp_path / "sweep"
-    res = bench(*FOUR, "--out", str(out), "--slurm", "--dry-run", "--partition", "cpu,long", "--cpus-per-task", "2",
-                "--time", "1-12:00:00", "--mem", "4G", "--gpus", "a100:1", "--workers", "3",
-                "--sbatch-args", "--account=rrg-me --qos=normal", "--", "--eval-episodes", "1", env=env)
+    res = bench(
+        *FOUR,
+        "--out",
+        str(out),
+        "--slurm",
+        "--dry-run",
+        "--partition",
+        "cpu,long",
+        "--cpus-per-task",
+        "2",
+        "--time",
+        "1-12:00:00",
+        "--mem",
+        "4G",
+        "--gpus",
+        "a100:1",
+        "--workers",
+        "3",
+        "--sbatch-args",
+        "--account=rrg-me --qos=normal",
+        "--",
+        "--eval-episodes",
+        "1",
+        env=env,
+    )
     assert res.returncode == 0, res.stderr
     folder = submission(out)
     assert re.fullmatch(r"\d{8}-\d{6}", folder.name)
     assert not calls.exists()  # nothing submitted
-    options = ["--job-name=benchmark-sweep", "--array=1-4%3", f"--output={folder}/task-%A_%a.out", f"--chdir={out}",
-               "--export=ALL", "--cpus-per-task=2", "--partition=cpu,long", "--time=1-12:00:00", "--mem=4G",
-               "--gpus=a100:1", "--account=rrg-me", "--qos=normal"]
+    options = [
+        "--job-name=benchmark-sweep",
+        "--array=1-4%3",
+        f"--output={folder}/task-%A_%a.out",
+        f"--chdir={out}",
+        "--export=ALL",
+        "--cpus-per-task=2",
+        "--partition=cpu,long",
+        "--time=1-12:00:00",
+        "--mem=4G",
+        "--gpus=a100:1",
+        "--account=rrg-me",
+        "--qos=normal",
+    ]
     assert sbatch_lines(folder) == [f"#SBATCH {o}" for o in options]
     # the sbatch command to submit it by hand carries the options too (over a user's SBATCH_* variables)
     wrote, hand = res.stdout.splitlines()
@@ -93,8 +134,10 @@ def test_dry_run_writes_the_array_script_and_its_manifest_and_submits_nothing(tm
     assert hand.startswith("submit it with: ")
     assert shlex.split(hand.removeprefix("submit it with: ")) == ["sbatch", *options, f"{folder}/array.sbatch"]
     script = (folder / "array.sbatch").read_text()
-    assert script.splitlines()[-1] == (f'exec {BENCH} --slurm-task {out} {folder}/manifest '
-                                       '"${SLURM_ARRAY_TASK_ID:?submit this job array with sbatch}"')
+    assert script.splitlines()[-1] == (
+        f"exec {BENCH} --slurm-task {out} {folder}/manifest "
+        '"${SLURM_ARRAY_TASK_ID:?submit this job array with sbatch}"'
+    )
     assert "# benchmark.sh --algos ppo\\ sac --envs InvertedPendulum-v5" in script  # the command that wrote it
     # line i of the manifest is run i of the sweep, the very command a local sweep runs
     lines = (folder / "manifest").read_text().splitlines()
@@ -109,34 +152,54 @@ def test_submits_the_array_with_sbatch_and_prints_the_job_id(tmp_path, slurm_sta
     assert res.returncode == 0, res.stderr
     folder = submission(out)
     # the script's options on the command line too, where they win over a user's SBATCH_* variables
-    assert calls.read_text().split() == ["--parsable", *(ln.split()[1] for ln in sbatch_lines(folder)),
-                                         f"{folder}/array.sbatch"]
+    assert calls.read_text().split() == [
+        "--parsable",
+        *(ln.split()[1] for ln in sbatch_lines(folder)),
+        f"{folder}/array.sbatch",
+    ]
     assert Path(f"{calls}.script").read_text() == (folder / "array.sbatch").read_text()
-    assert res.stdout.splitlines()[0] == f"benchmark.sh: submitted Slurm job array 4242: 4 runs (0 already done) of {out}"
+    assert (
+        res.stdout.splitlines()[0] == f"benchmark.sh: submitted Slurm job array 4242: 4 runs (0 already done) of {out}"
+    )
     assert f"plot_results.py {out}" in res.stdout
     assert res.stderr == "sbatch: warning: a warning\n"  # sbatch's messages are shown
     assert (folder / "job_id").read_text() == "4242\n"
     assert sorted(p.name for p in folder.iterdir()) == ["array.sbatch", "job_id", "manifest"]
     # no --workers: no limit on the tasks at once; one CPU per task by default
-    assert sbatch_lines(folder)[1:6] == ["#SBATCH --array=1-4", f"#SBATCH --output={folder}/task-%A_%a.out",
-                                         f"#SBATCH --chdir={out}", "#SBATCH --export=ALL", "#SBATCH --cpus-per-task=1"]
+    assert sbatch_lines(folder)[1:6] == [
+        "#SBATCH --array=1-4",
+        f"#SBATCH --output={folder}/task-%A_%a.out",
+        f"#SBATCH --chdir={out}",
+        "#SBATCH --export=ALL",
+        "#SBATCH --cpus-per-task=1",
+    ]
 
 
 def array_task(folder: Path, index, fake, records, **extra):
     """Runs the array script as Slurm starts task `index` of job 77 on node7 with 3 CPUs."""
-    env = dict(without_slurm_settings(fake_env(fake, records)), SLURM_ARRAY_JOB_ID="77", SLURM_CPUS_PER_TASK="3",
-               SLURMD_NODENAME="node7", **extra)
+    env = dict(
+        without_slurm_settings(fake_env(fake, records)),
+        SLURM_ARRAY_JOB_ID="77",
+        SLURM_CPUS_PER_TASK="3",
+        SLURMD_NODENAME="node7",
+        **extra,
+    )
     if index is not None:
         env["SLURM_ARRAY_TASK_ID"] = str(index)
-    return subprocess.run(["bash", str(folder / "array.sbatch")], capture_output=True, text=True, env=env,
-                          cwd="/", timeout=60)
+    return subprocess.run(
+        ["bash", str(folder / "array.sbatch")], capture_output=True, text=True, env=env, cwd="/", timeout=60
+    )
 
 
 def test_an_array_task_runs_its_manifest_line_as_a_local_sweep_runs_it(tmp_path, fake_python):
     fake, records = fake_python
     out = tmp_path / "sweep"
-    assert bench(*FOUR, "--out", str(out), "--slurm", "--dry-run", "--cpus-per-task", "3",
-                 env=fake_env(fake, records)).returncode == 0
+    assert (
+        bench(
+            *FOUR, "--out", str(out), "--slurm", "--dry-run", "--cpus-per-task", "3", env=fake_env(fake, records)
+        ).returncode
+        == 0
+    )
     folder = submission(out)
     cmd = manifest_commands(folder)[2]  # sac, seed 1
     res = array_task(folder, 3, fake, records)
@@ -147,8 +210,9 @@ def test_an_array_task_runs_its_manifest_line_as_a_local_sweep_runs_it(tmp_path,
     assert " ".join([str(fake), *start["argv"]]) == cmd
     logs = out / "logs" / "sac"
     assert (logs / f"{ENV}__1.done").read_text() == cmd + "\n"
-    assert (logs / f"{ENV}__1.log").read_text().splitlines()[0] == \
-        f"# in {out} on node7, Slurm job 77_3 with OMP_NUM_THREADS=3: {cmd}"
+    assert (logs / f"{ENV}__1.log").read_text().splitlines()[
+        0
+    ] == f"# in {out} on node7, Slurm job 77_3 with OMP_NUM_THREADS=3: {cmd}"
     [run] = (out / "runs").iterdir()
     assert run.name.startswith(f"{ENV}__sac__1__")
     # the same task again (requeued, or the script submitted again by hand) leaves the finished run alone
@@ -195,8 +259,12 @@ def test_a_resubmission_holds_only_the_runs_not_done(tmp_path, fake_python, slur
     assert array_task(first, 1, fake, records).returncode == 0
     assert array_task(first, 4, fake, records, FAKE_EXIT="1").returncode == 1  # failed
     # task 2 is cut off by its time limit: Slurm TERMs the whole task, which leaves a partial folder and no marker
-    cut = subprocess.Popen(["bash", str(first / "array.sbatch")], start_new_session=True, stdout=subprocess.DEVNULL,
-                           env=dict(without_slurm_settings(env), SLURM_ARRAY_TASK_ID="2", FAKE_SLEEP="60"))
+    cut = subprocess.Popen(
+        ["bash", str(first / "array.sbatch")],
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        env=dict(without_slurm_settings(env), SLURM_ARRAY_TASK_ID="2", FAKE_SLEEP="60"),
+    )
     deadline = time.monotonic() + 60
     while len(read_records(records)) < 5:  # the two runs before wrote start and end, this one its start
         assert time.monotonic() < deadline and cut.poll() is None, "task 2 never started"
@@ -216,7 +284,9 @@ def test_a_resubmission_holds_only_the_runs_not_done(tmp_path, fake_python, slur
     [redone] = (out / "runs").glob(f"{ENV}__ppo__2__*")  # the partial folder replaced, one folder per run
     assert redone != partial
     res = bench(*FOUR, "--out", str(out), "--slurm", env=env)
-    assert res.returncode == 0 and res.stdout.startswith(f"benchmark.sh: nothing to submit: all 4 runs in {out} are done")
+    assert res.returncode == 0 and res.stdout.startswith(
+        f"benchmark.sh: nothing to submit: all 4 runs in {out} are done"
+    )
     assert len(list((out / "slurm").iterdir())) == 2 and len(calls.read_text().splitlines()) == 2
     # and the local sweep agrees: nothing to do
     assert "0 runs to do (4 already done)" in bench(*FOUR, "--out", str(out), env=env).stdout
@@ -231,33 +301,41 @@ def test_runs_still_queued_in_an_array_of_the_folder_are_not_started_again(tmp_p
     # squeue lists the sac array (submitted through a symlink to the folder) once per running task, another
     # folder's array, and an interactive job (no script: "bash")
     env["FAKE_SQUEUE"] = f"17|/elsewhere/slurm/x/array.sbatch\\n9|bash\\n4242|{queued}\\n4242|{queued}\\n"
-    message = (f"error: sac {ENV} seed 1 is still in the queue, in Slurm job 4242 ({queued}): "
-               "wait for it (squeue -j 4242) or cancel it (scancel 4242)\n")
+    message = (
+        f"error: sac {ENV} seed 1 is still in the queue, in Slurm job 4242 ({queued}): "
+        "wait for it (squeue -j 4242) or cancel it (scancel 4242)\n"
+    )
     for extra in (["--slurm"], ["--slurm", "--dry-run"], []):  # a resubmission, and a local sweep, of those runs
         res = bench(*FOUR, "--out", str(out), *extra, env=env)
         assert res.returncode == 2 and res.stderr == message
     assert not calls.exists() and not (out / "logs").exists() and len(list((out / "slurm").iterdir())) == 1
     # all the user's queued and running jobs, whatever SQUEUE_* variables would filter
     user = subprocess.run(["id", "-un"], capture_output=True, text=True).stdout.strip()
-    assert Path(env["FAKE_BIN"], "squeue-calls").read_text().splitlines()[0] == f"-a -h -t PD,R,CG,CF,S -u {user} -o %F|%o"
+    assert (
+        Path(env["FAKE_BIN"], "squeue-calls").read_text().splitlines()[0] == f"-a -h -t PD,R,CG,CF,S -u {user} -o %F|%o"
+    )
     # the folder's runs that no queued array holds go ahead: ppo's, while sac's are queued
     res = bench(*sweep_of("ppo"), "--out", str(out), "--slurm", env=env)
     assert res.returncode == 0 and "submitted Slurm job array 4242: 2 runs (0 already done)" in res.stdout
     # a squeue that fails warns and stops nothing
     fake_tool(Path(env["FAKE_BIN"]), "squeue", "echo 'squeue: error: Unable to contact slurm controller' >&2; exit 1\n")
     res = bench(*FOUR, "--out", str(out), "--slurm", "--dry-run", env=env)
-    assert res.returncode == 0 and res.stderr == ("benchmark.sh: warning: squeue failed (squeue: error: Unable to "
-                                                  f"contact slurm controller), so runs of {out} still queued in Slurm "
-                                                  "cannot be left out\n")
+    assert res.returncode == 0 and res.stderr == (
+        "benchmark.sh: warning: squeue failed (squeue: error: Unable to "
+        f"contact slurm controller), so runs of {out} still queued in Slurm "
+        "cannot be left out\n"
+    )
 
 
 def test_a_sweep_larger_than_the_clusters_arrays_is_refused(tmp_path, slurm_stand_ins):
     env, calls = slurm_stand_ins
     env["FAKE_SCONTROL"] = "MaxArraySize            = 4\\nMaxJobCount             = 10000\\n"
     res = bench(*FOUR, "--out", str(tmp_path), "--slurm", env=env)
-    assert res.returncode == 2 and res.stderr == ("error: 4 runs are more tasks than a job array takes here "
-                                                  "(MaxArraySize = 4): submit the sweep in parts into the same --out, "
-                                                  "e.g. one --envs at a time\n")
+    assert res.returncode == 2 and res.stderr == (
+        "error: 4 runs are more tasks than a job array takes here "
+        "(MaxArraySize = 4): submit the sweep in parts into the same --out, "
+        "e.g. one --envs at a time\n"
+    )
     assert not calls.exists() and not (tmp_path / "slurm").exists()
     env["FAKE_SCONTROL"] = "MaxArraySize            = 5\\n"  # indices 1-4 are below 5
     assert bench(*FOUR, "--out", str(tmp_path), "--slurm", env=env).returncode == 0
@@ -268,18 +346,29 @@ def test_a_file_system_without_locks_only_warns(tmp_path, slurm_stand_ins):
     fake_tool(Path(env["FAKE_BIN"]), "flock", "echo 'flock: 9: Function not implemented' >&2; exit 1\n")
     res = bench(*FOUR, "--out", str(tmp_path), "--slurm", env=env)
     assert res.returncode == 0 and "submitted Slurm job array 4242" in res.stdout
-    assert res.stderr.splitlines()[0] == (f"benchmark.sh: warning: flock does not work in {tmp_path} (a file system "
-                                          "without locks?), so nothing stops a second sweep there at the same time")
+    assert res.stderr.splitlines()[0] == (
+        f"benchmark.sh: warning: flock does not work in {tmp_path} (a file system "
+        "without locks?), so nothing stops a second sweep there at the same time"
+    )
 
 
 def test_sbatch_refusing_the_array_shows_its_message_and_leaves_no_submission(tmp_path, slurm_stand_ins):
     env, _ = slurm_stand_ins
     out = tmp_path / "sweep"
-    res = bench(*FOUR, "--out", str(out), "--slurm", "--partition", "gpu",
-                env=dict(env, FAKE_SBATCH_FAIL="invalid partition specified: gpu"))
+    res = bench(
+        *FOUR,
+        "--out",
+        str(out),
+        "--slurm",
+        "--partition",
+        "gpu",
+        env=dict(env, FAKE_SBATCH_FAIL="invalid partition specified: gpu"),
+    )
     assert res.returncode == 2
-    assert res.stderr == ("sbatch: error: invalid partition specified: gpu\n"
-                          "error: sbatch did not submit the job array (its message is above)\n")
+    assert res.stderr == (
+        "sbatch: error: invalid partition specified: gpu\n"
+        "error: sbatch did not submit the job array (its message is above)\n"
+    )
     assert list((out / "slurm").iterdir()) == []
 
 
@@ -293,31 +382,47 @@ def test_without_sbatch_only_a_dry_run_works(tmp_path):
                 (bin_dir / f.name).symlink_to(f)
     env = dict(os.environ, PATH=str(bin_dir), PYTHON=PY)
     res = bench(*FOUR, "--out", str(tmp_path / "sweep"), "--slurm", env=env)
-    assert res.returncode == 2 and res.stderr == ("error: sbatch is not on PATH: --slurm submits with Slurm's sbatch "
-                                                  "(with --dry-run it only writes the job array)\n")
+    assert res.returncode == 2 and res.stderr == (
+        "error: sbatch is not on PATH: --slurm submits with Slurm's sbatch "
+        "(with --dry-run it only writes the job array)\n"
+    )
     assert bench(*FOUR, "--out", str(tmp_path / "sweep"), "--slurm", "--dry-run", env=env).returncode == 0
     assert len((submission(tmp_path / "sweep") / "manifest").read_text().splitlines()) == 4
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--partition", "cpu"], "error: --partition is an option of the Slurm jobs: it needs --slurm"),
-    (["--sbatch-args", "--account=x"], "error: --sbatch-args needs --slurm"),
-    (["--slurm", "--time", "2 days"], "error: --time takes MM, HH:MM:SS or D-HH:MM:SS, not '2 days'"),
-    (["--slurm", "--time", "12:00:00:00"], "error: --time takes MM, HH:MM:SS or D-HH:MM:SS"),
-    (["--slurm", "--mem", "4GB"], "error: --mem takes megabytes, or a number with K, M, G or T (0: all of a node's), "
-                                  "not '4GB'"),
-    (["--slurm", "--cpus-per-task", "0"], "error: --cpus-per-task takes a positive integer, not '0'"),
-    (["--slurm", "--gpus", "a100"], "error: --gpus takes a count, or TYPE:COUNT, not 'a100'"),
-    (["--slurm", "--partition", "a b"], "error: --partition takes a partition name"),
-    (["--slurm", "--workers", "0"], "error: --workers must be a positive integer"),
-    (["--slurm", "--sbatch-args", "--array=1-3"], "error: --sbatch-args cannot set --array (--array): --slurm sets"),
-    (["--slurm", "--sbatch-args", "--arr=1-3"], "error: --sbatch-args cannot set --arr (--array): --slurm sets"),
-    (["--slurm", "--sbatch-args", "--chdir=/"], "error: --sbatch-args cannot set --chdir (--chdir): --slurm sets"),
-    (["--slurm", "--sbatch-args", "-o x.out"], "error: --sbatch-args takes long sbatch options of one word each"),
-    (["--slurm", "--sbatch-args", "-Ha1-9"], "error: --sbatch-args takes long sbatch options of one word each"),
-    (["--slurm", "--sbatch-args", "--account rrg"], "error: --sbatch-args takes long sbatch options of one word each"),
-    (["--slurm", "--sbatch-args", "--comment=a#b"], "error: --sbatch-args cannot hold % # \\ ' or \" (sbatch reads"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--partition", "cpu"], "error: --partition is an option of the Slurm jobs: it needs --slurm"),
+        (["--sbatch-args", "--account=x"], "error: --sbatch-args needs --slurm"),
+        (["--slurm", "--time", "2 days"], "error: --time takes MM, HH:MM:SS or D-HH:MM:SS, not '2 days'"),
+        (["--slurm", "--time", "12:00:00:00"], "error: --time takes MM, HH:MM:SS or D-HH:MM:SS"),
+        (
+            ["--slurm", "--mem", "4GB"],
+            "error: --mem takes megabytes, or a number with K, M, G or T (0: all of a node's), not '4GB'",
+        ),
+        (["--slurm", "--cpus-per-task", "0"], "error: --cpus-per-task takes a positive integer, not '0'"),
+        (["--slurm", "--gpus", "a100"], "error: --gpus takes a count, or TYPE:COUNT, not 'a100'"),
+        (["--slurm", "--partition", "a b"], "error: --partition takes a partition name"),
+        (["--slurm", "--workers", "0"], "error: --workers must be a positive integer"),
+        (
+            ["--slurm", "--sbatch-args", "--array=1-3"],
+            "error: --sbatch-args cannot set --array (--array): --slurm sets",
+        ),
+        (["--slurm", "--sbatch-args", "--arr=1-3"], "error: --sbatch-args cannot set --arr (--array): --slurm sets"),
+        (["--slurm", "--sbatch-args", "--chdir=/"], "error: --sbatch-args cannot set --chdir (--chdir): --slurm sets"),
+        (["--slurm", "--sbatch-args", "-o x.out"], "error: --sbatch-args takes long sbatch options of one word each"),
+        (["--slurm", "--sbatch-args", "-Ha1-9"], "error: --sbatch-args takes long sbatch options of one word each"),
+        (
+            ["--slurm", "--sbatch-args", "--account rrg"],
+            "error: --sbatch-args takes long sbatch options of one word each",
+        ),
+        (
+            ["--slurm", "--sbatch-args", "--comment=a#b"],
+            "error: --sbatch-args cannot hold % # \\ ' or \" (sbatch reads",
+        ),
+    ],
+)
 def test_bad_slurm_input_gives_one_error_line(tmp_path, args, message):
     res = bench("--dry-run", "--algos", "ppo", "--out", str(tmp_path / "sweep"), *args)
     assert res.returncode == 2
@@ -328,16 +433,21 @@ def test_bad_slurm_input_gives_one_error_line(tmp_path, args, message):
 @pytest.mark.parametrize("name", ["my sweep", "sweep#1", "100%", "it's"])
 def test_an_out_path_sbatch_would_misread_is_refused(tmp_path, name):
     res = bench("--dry-run", "--algos", "ppo", "--slurm", "--out", str(tmp_path / name))
-    assert res.returncode == 2 and res.stderr == ("error: --slurm needs an --out path without spaces, % # \\ ' or \" "
-                                                  f"(sbatch reads them in its own way), not '{tmp_path / name}'\n")
+    assert res.returncode == 2 and res.stderr == (
+        "error: --slurm needs an --out path without spaces, % # \\ ' or \" "
+        f"(sbatch reads them in its own way), not '{tmp_path / name}'\n"
+    )
     assert list(tmp_path.iterdir()) == []  # and it was not created
 
 
-@pytest.mark.parametrize("args, message", [
-    ([], "error: --slurm-task takes OUT MANIFEST INDEX"),
-    (["out", "manifest", "0"], "error: --slurm-task takes OUT MANIFEST INDEX"),
-    (["out", "/nonexistent/manifest", "3"], "error: no line 3 in the manifest '/nonexistent/manifest'"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ([], "error: --slurm-task takes OUT MANIFEST INDEX"),
+        (["out", "manifest", "0"], "error: --slurm-task takes OUT MANIFEST INDEX"),
+        (["out", "/nonexistent/manifest", "3"], "error: no line 3 in the manifest '/nonexistent/manifest'"),
+    ],
+)
 def test_a_bad_array_task_is_one_error_line(args, message):
     res = bench("--slurm-task", *args)
     assert res.returncode == 2 and res.stderr.count("\n") == 1 and res.stderr.startswith(message), res.stderr
@@ -359,8 +469,10 @@ def install_slurm_or_skip():
     if not missing:
         return
     if os.geteuid() != 0 or not shutil.which("apt-get"):
-        pytest.skip(f"Slurm is not installed (no {', '.join(missing)}) and installing it needs root and apt-get: "
-                    f"apt-get install {' '.join(SLURM_PACKAGES)}")
+        pytest.skip(
+            f"Slurm is not installed (no {', '.join(missing)}) and installing it needs root and apt-get: "
+            f"apt-get install {' '.join(SLURM_PACKAGES)}"
+        )
     apt = ["apt-get", "install", "-y", "--no-install-recommends", *SLURM_PACKAGES]
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
     if subprocess.run(apt, capture_output=True, env=env, timeout=900).returncode != 0:
@@ -445,17 +557,30 @@ def slurm():
     logs = [d / "munge" / "munged.log", d / "slurmctld.log", d / "slurmd.log"]
 
     def tails():
-        return "\n".join(f"--- {log}:\n" + "\n".join(log.read_text().splitlines()[-15:]) for log in logs if log.exists())
+        return "\n".join(
+            f"--- {log}:\n" + "\n".join(log.read_text().splitlines()[-15:]) for log in logs if log.exists()
+        )
 
     try:
-        for cmd in ([slurm_tool("munged"), f"--socket={d}/munge/munge.sock", f"--key-file={key}",
-                     f"--pid-file={pid_files[2]}", f"--log-file={logs[0]}", f"--seed-file={d}/munge/seed"],
-                    [slurm_tool("slurmctld")], [slurm_tool("slurmd"), "-N", "localhost"]):
+        for cmd in (
+            [
+                slurm_tool("munged"),
+                f"--socket={d}/munge/munge.sock",
+                f"--key-file={key}",
+                f"--pid-file={pid_files[2]}",
+                f"--log-file={logs[0]}",
+                f"--seed-file={d}/munge/seed",
+            ],
+            [slurm_tool("slurmctld")],
+            [slurm_tool("slurmd"), "-N", "localhost"],
+        ):
             res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60)
             assert res.returncode == 0, f"{cmd[0]} did not start: {res.stderr}\n{tails()}"
         deadline = time.monotonic() + 60
-        while subprocess.run(["sinfo", "-h", "-N", "-o", "%t"], capture_output=True, text=True,
-                             env=env).stdout.strip() != "idle":
+        while (
+            subprocess.run(["sinfo", "-h", "-N", "-o", "%t"], capture_output=True, text=True, env=env).stdout.strip()
+            != "idle"
+        ):
             assert time.monotonic() < deadline, f"the test node never became idle\n{tails()}"
             time.sleep(0.5)
         yield env
@@ -467,7 +592,9 @@ def slurm():
 def wait_out_of_queue(job, env, timeout):
     """Polls squeue until job `job` has left the queue; cancels it and fails after timeout seconds."""
     deadline = time.monotonic() + timeout
-    while subprocess.run(["squeue", "-h", "-j", job, "-o", "%i"], capture_output=True, text=True, env=env).stdout.strip():
+    while subprocess.run(
+        ["squeue", "-h", "-j", job, "-o", "%i"], capture_output=True, text=True, env=env
+    ).stdout.strip():
         if time.monotonic() > deadline:
             subprocess.run(["scancel", job], env=env)
             pytest.fail(f"Slurm job {job} did not leave the queue within {timeout} s")
@@ -492,10 +619,36 @@ def submit(env, *args):
 @pytest.mark.slurm
 def test_a_sweep_runs_as_a_job_array_on_a_real_slurm(slurm, tmp_path):
     out = tmp_path / "sweep"
-    options = ["--algos", "ppo_plus", "--seeds", "1-2", "--total-timesteps", "400", "--out", str(out), "--slurm",
-               "--time", "00:10:00", "--mem", "100", "--workers", "2"]
-    flags = ["--", "--num-steps", "200", "--minibatch-size", "100", "--buffer-size", "400", "--eval-every", "200",
-             "--eval-episodes", "1"]
+    options = [
+        "--algos",
+        "ppo_plus",
+        "--seeds",
+        "1-2",
+        "--total-timesteps",
+        "400",
+        "--out",
+        str(out),
+        "--slurm",
+        "--time",
+        "00:10:00",
+        "--mem",
+        "100",
+        "--workers",
+        "2",
+    ]
+    flags = [
+        "--",
+        "--num-steps",
+        "200",
+        "--minibatch-size",
+        "100",
+        "--buffer-size",
+        "400",
+        "--eval-every",
+        "200",
+        "--eval-episodes",
+        "1",
+    ]
     sweep = [*options, *flags]
     # an array held in the queue: the real squeue shows it, so its runs cannot be submitted again
     held, _ = submit(slurm, "--envs", ENV, *options, "--sbatch-args", "--hold", *flags)
@@ -520,22 +673,34 @@ def test_a_sweep_runs_as_a_job_array_on_a_real_slurm(slurm, tmp_path):
         # the node as Slurm names it (slurm.conf's NodeName), which is not this machine's hostname
         assert log[0] == f"# in {out} on localhost, Slurm job {job}_{task} with OMP_NUM_THREADS=1: {cmd}"
         assert [ln.split()[0] for ln in log if "eval/episodic_return=" in ln] == ["global_step=200", "global_step=400"]
-        assert (folder / f"task-{job}_{task}.out").read_text().splitlines()[-1].startswith(
-            f"[{task}/2] done  ppo_plus {ENV} seed {seed}")
+        assert (
+            (folder / f"task-{job}_{task}.out")
+            .read_text()
+            .splitlines()[-1]
+            .startswith(f"[{task}/2] done  ppo_plus {ENV} seed {seed}")
+        )
     # plot_results.py reads the cluster's sweep as a local one: the table holds the two final returns
-    plotted = subprocess.run([PY, str(ROOT / "plot_results.py"), str(out), "--bin-size", "200", "--resamples", "200"],
-                             capture_output=True, text=True, timeout=300)
+    plotted = subprocess.run(
+        [PY, str(ROOT / "plot_results.py"), str(out), "--bin-size", "200", "--resamples", "200"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert plotted.returncode == 0, plotted.stderr
     finals = [read_scalars(d)["eval/episodic_return"][-1][1] for d in sorted((out / "runs").iterdir())]
-    assert f"| ppo_plus | {np.mean(finals):.1f} ± {np.std(finals, ddof=1) / np.sqrt(2):.1f} (2) |" in \
-        (out / "sweep.md").read_text()
+    assert (
+        f"| ppo_plus | {np.mean(finals):.1f} ± {np.std(finals, ddof=1) / np.sqrt(2):.1f} (2) |"
+        in (out / "sweep.md").read_text()
+    )
     finished = sorted(p.name for p in (out / "runs").iterdir())
     # the same sweep with one more env: only its two runs go to Slurm, and they fail there (no such env)
     job2, printed = submit(slurm, "--envs", f"{ENV} NoSuchEnv-v5", *sweep)
     assert "2 runs (2 already done)" in printed
     assert wait_for_array(job2, slurm) == {1: ("FAILED", "1:0"), 2: ("FAILED", "1:0")}
     assert [ln.split("|")[2:4] for ln in (submission(out, job2) / "manifest").read_text().splitlines()] == [
-        ["NoSuchEnv-v5", "1"], ["NoSuchEnv-v5", "2"]]
+        ["NoSuchEnv-v5", "1"],
+        ["NoSuchEnv-v5", "2"],
+    ]
     for seed in (1, 2):
         base = out / "logs" / "ppo_plus" / f"NoSuchEnv-v5__{seed}"
         assert base.with_suffix(".failed").read_text() == "1\n"

@@ -1,6 +1,7 @@
 """Tests of lqr_gradient_study.py (Revisiting PPO §4.2, Appendix E, Figure 3): exact LQR closed forms
 against Monte Carlo and finite differences, the gradient estimators against an exact critic, what each
 configuration flag changes, and the CLI's outputs. Seeded; well under two minutes on 2 cores."""
+
 import csv
 import dataclasses
 import os
@@ -95,10 +96,14 @@ def test_gradient_vanishes_at_riccati_gain_and_gain_step_improves():
     K0 = np.zeros((lqr.action_dim(8), 8))
     Kstar = lqr.riccati_gain(sys_, 0.99)
     assert np.linalg.norm(lqr.policy_gradient(sys_, Kstar, SIGMA, 0.99)) < 1e-9 * np.linalg.norm(
-        lqr.policy_gradient(sys_, K0, SIGMA, 0.99))
+        lqr.policy_gradient(sys_, K0, SIGMA, 0.99)
+    )
     K1 = lqr.gain_step(sys_, K0, 0.99, 0.05)
-    assert lqr.expected_cost(sys_, Kstar, SIGMA, 0.99) < lqr.expected_cost(sys_, K1, SIGMA, 0.99) < lqr.expected_cost(
-        sys_, K0, SIGMA, 0.99)
+    assert (
+        lqr.expected_cost(sys_, Kstar, SIGMA, 0.99)
+        < lqr.expected_cost(sys_, K1, SIGMA, 0.99)
+        < lqr.expected_cost(sys_, K0, SIGMA, 0.99)
+    )
 
 
 @pytest.mark.parametrize("reward_scale", [1.0, 0.01])
@@ -118,8 +123,17 @@ def test_exact_critic_gives_cosine_one(system2, reward_scale):
 
 
 def small_args(**overrides):
-    base = dict(dims=(2,), num_runs=2, interactions_per_iter=500, eval_every=1000, total_interactions=2000,
-                td_updates_per_iter=20, buffer_size=1500, batch_size=32, hidden_size=16)
+    base = dict(
+        dims=(2,),
+        num_runs=2,
+        interactions_per_iter=500,
+        eval_every=1000,
+        total_interactions=2000,
+        td_updates_per_iter=20,
+        buffer_size=1500,
+        batch_size=32,
+        hidden_size=16,
+    )
     return lqr.finalize_args(dataclasses.replace(lqr.Args(), **{**base, **overrides}))
 
 
@@ -140,8 +154,7 @@ def test_on_policy_window_holds_only_current_iteration():
 
 def test_min_target_takes_min_over_the_twin_critics():
     rewards = torch.tensor([[1.0, -1.0], [0.5, 2.0]])
-    q_next = torch.tensor([[[3.0, -2.0], [1.0, 4.0]],
-                           [[3.0, -2.0], [1.0, 4.0]]])  # [group, critic, batch]
+    q_next = torch.tensor([[[3.0, -2.0], [1.0, 4.0]], [[3.0, -2.0], [1.0, 4.0]]])  # [group, critic, batch]
     y = lqr.td_targets(rewards, q_next, 0.5, torch.tensor([True, False]))
     torch.testing.assert_close(y[0], torch.tensor([[1.5, -2.0], [1.5, -2.0]]))  # r + γ min_j Q_j, shared
     torch.testing.assert_close(y[1], torch.tensor([[2.0, 1.0], [1.0, 4.0]]))  # r + γ Q_i, per critic
@@ -167,10 +180,34 @@ def test_layernorm_present_only_where_configured():
 
 def run_cli(tmp_path, name, *flags):
     out = tmp_path / name
-    cmd = [sys.executable, SCRIPT, "--dims", "2", "3", "--num-runs", "2", "--interactions-per-iter", "500",
-           "--eval-every", "1000", "--total-interactions", "2000", "--td-updates-per-iter", "20",
-           "--buffer-size", "1500", "--batch-size", "32", "--hidden-size", "16", "--threads", "1",
-           "--results-dir", str(out), *flags]
+    cmd = [
+        sys.executable,
+        SCRIPT,
+        "--dims",
+        "2",
+        "3",
+        "--num-runs",
+        "2",
+        "--interactions-per-iter",
+        "500",
+        "--eval-every",
+        "1000",
+        "--total-interactions",
+        "2000",
+        "--td-updates-per-iter",
+        "20",
+        "--buffer-size",
+        "1500",
+        "--batch-size",
+        "32",
+        "--hidden-size",
+        "16",
+        "--threads",
+        "1",
+        "--results-dir",
+        str(out),
+        *flags,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     return proc, out
 

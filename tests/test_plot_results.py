@@ -2,6 +2,7 @@
 aggregate (IQM, stratified bootstrap) tables, the figure, duplicate and unparsable run folders, LABEL=DIR comparisons
 of several sweeps, and the CLI's one-line errors -- on synthetic tensorboard event files with hand-computable values.
 Seeded; a few seconds."""
+
 import math
 import re
 import subprocess
@@ -50,8 +51,12 @@ def sweep(tmp_path_factory):
         for exp in EXPS:
             steps = PPO_STEPS if exp == "ppo" else PLUS_STEPS
             for seed in SEEDS:
-                write_run(runs, f"{env}__{exp}__{seed}__{1765700000 + seed}", steps,
-                          [value(env, exp, seed, k) for k in range(1, 6)])
+                write_run(
+                    runs,
+                    f"{env}__{exp}__{seed}__{1765700000 + seed}",
+                    steps,
+                    [value(env, exp, seed, k) for k in range(1, 6)],
+                )
     write_run(runs, "Hopper-v5__ppo_plus__1__1765600000", PLUS_STEPS, [1e6] * 5)  # an older run, rerun since
     write_run(runs, "scratch", PLUS_STEPS, [-1e6] * 5)
     for env in ENVS:  # benchmark.sh's markers of finished runs
@@ -80,10 +85,20 @@ def expected_normalised(exp):
 def test_parse_run_name():
     assert pr.parse_run_name("Hopper-v5__ppo_plus__3__1765700000") == ("Hopper-v5", "ppo_plus", 3, 1765700000)
     assert pr.parse_run_name("dm_control_dog-run-v0__ppo_plus-no-entropy__1__1765700001") == (
-        "dm_control_dog-run-v0", "ppo_plus-no-entropy", 1, 1765700001)
+        "dm_control_dog-run-v0",
+        "ppo_plus-no-entropy",
+        1,
+        1765700001,
+    )
     assert pr.parse_run_name("Walker2d-v5__ppo.lam__0.7__12__99") == ("Walker2d-v5", "ppo.lam__0.7", 12, 99)
-    for bad in ("scratch", "Hopper-v5__ppo__1", "Hopper-v5__ppo__one__17657", "Hopper-v5____1__17657",
-                "__ppo__1__17657", "Hopper-v5__ppo__1__t17657"):
+    for bad in (
+        "scratch",
+        "Hopper-v5__ppo__1",
+        "Hopper-v5__ppo__one__17657",
+        "Hopper-v5____1__17657",
+        "__ppo__1__17657",
+        "Hopper-v5__ppo__1__t17657",
+    ):
         assert pr.parse_run_name(bad) is None, bad
 
 
@@ -138,9 +153,11 @@ def test_ppo_steps_land_in_the_same_bins_as_exact_multiples():
 
 def test_curve_stats_equal_numpy():
     rng = np.random.default_rng(0)
-    curves = [(np.array([0, 10, 20, 30]), rng.normal(size=4)),
-              (np.array([0, 10, 20]), rng.normal(size=3)),
-              (np.array([10, 20, 30, 40]), rng.normal(size=4))]
+    curves = [
+        (np.array([0, 10, 20, 30]), rng.normal(size=4)),
+        (np.array([0, 10, 20]), rng.normal(size=3)),
+        (np.array([10, 20, 30, 40]), rng.normal(size=4)),
+    ]
     bins, mean, se, n = pr.curve_stats(curves)
     assert bins.tolist() == [0, 10, 20, 30, 40]
     assert n.tolist() == [2, 3, 3, 2, 1]
@@ -152,8 +169,11 @@ def test_curve_stats_equal_numpy():
 
 
 def test_normalise_and_degenerate_env():
-    finals = {("A", "x"): {1: (10, 0.0), 2: (10, 10.0)}, ("A", "y"): {1: (10, 5.0)},
-              ("B", "x"): {1: (10, 3.0), 2: (10, 3.0)}}
+    finals = {
+        ("A", "x"): {1: (10, 0.0), 2: (10, 10.0)},
+        ("A", "y"): {1: (10, 5.0)},
+        ("B", "x"): {1: (10, 3.0), 2: (10, 3.0)},
+    }
     scores, degenerate = pr.normalise(finals)
     np.testing.assert_allclose(scores[("A", "x")], [0.0, 1.0])
     np.testing.assert_allclose(scores[("A", "y")], [0.5])
@@ -164,7 +184,9 @@ def test_normalise_and_degenerate_env():
 def test_iqm_with_ci():
     per_env = expected_normalised("ppo")
     point, low, high = pr.iqm_with_ci(per_env, resamples=2000, seed=0)
-    assert point == pytest.approx(scipy.stats.trim_mean(np.concatenate(per_env), 0.25)) and point == pytest.approx(1 / 7)
+    assert point == pytest.approx(scipy.stats.trim_mean(np.concatenate(per_env), 0.25)) and point == pytest.approx(
+        1 / 7
+    )
     assert low <= point <= high and low < high
     assert pr.iqm_with_ci(per_env, resamples=2000, seed=0) == (point, low, high)  # seeded
     # degenerate: an env with one seed, or all scores equal -> no CI
@@ -186,7 +208,7 @@ def table_cells(text, header_start):
     i = next(k for k, line in enumerate(lines) if line.startswith(header_start))
     header = [c.strip() for c in lines[i].strip("|").split("|")]
     cells = {}
-    for line in lines[i + 2:]:
+    for line in lines[i + 2 :]:
         if not line.startswith("|"):
             break
         row = [c.strip() for c in line.strip("|").split("|")]
@@ -207,7 +229,7 @@ def test_final_return_table(outputs):
             x = expected_finals(env, exp)
             assert cells[(exp, env)] == f"{x.mean():.1f} ± {x.std(ddof=1) / math.sqrt(3):.1f} (3)"
     # the step each final value was taken at: the runs' last logged step
-    second = text[text.index("Env step of that final value"):]
+    second = text[text.index("Env step of that final value") :]
     steps = table_cells(second, "| exp |")
     assert steps[("ppo", "Hopper-v5")] == "98304" and steps[("ppo_plus", "dm_control_dog-run-v0")] == "100000"
 
@@ -268,16 +290,20 @@ def test_png_and_figure(sweep, outputs):
             assert line.get_color() == colours[exp]
     assert colours["ppo"] != colours["ppo_plus"]
     # four envs: a 2 x 3 grid whose two spare cells are removed, window 2 against a hand-computed curve
-    four = {(env, "x", 1): pr.Run(pr.RunName(env, "x", 1, 1), None, np.array(PLUS_STEPS), SHAPE)
-            for env in ("A-v0", "B-v0", "C-v0", "D-v0")}
+    four = {
+        (env, "x", 1): pr.Run(pr.RunName(env, "x", 1, 1), None, np.array(PLUS_STEPS), SHAPE)
+        for env in ("A-v0", "B-v0", "C-v0", "D-v0")
+    }
     fig = pr.plot("four", four, 20000, 2, KEY)
     assert [ax.get_title() for ax in fig.axes] == ["A-v0", "B-v0", "C-v0", "D-v0"]
     np.testing.assert_allclose(fig.axes[3].lines[0].get_ydata(), [1.0, 2.0, 3.5, 5.0, 4.0])
 
 
 def test_band_is_the_standard_error_or_the_standard_deviation():
-    runs = {("A-v0", "x", s): pr.Run(pr.RunName("A-v0", "x", s, 1), None, np.array([20000, 40000]), np.array(v))
-            for s, v in ((1, [0.0, 0.0]), (2, [2.0, 4.0]), (3, [4.0, 8.0]))}  # means 2, 4; stds 2, 4
+    runs = {
+        ("A-v0", "x", s): pr.Run(pr.RunName("A-v0", "x", s, 1), None, np.array([20000, 40000]), np.array(v))
+        for s, v in ((1, [0.0, 0.0]), (2, [2.0, 4.0]), (3, [4.0, 8.0]))
+    }  # means 2, 4; stds 2, 4
     for band, factor in (("se", 1 / np.sqrt(3)), ("std", 1.0)):
         fig = pr.plot("b", runs, 20000, 1, KEY, band)
         ys = fig.axes[0].collections[0].get_paths()[0].vertices[:, 1]
@@ -309,8 +335,12 @@ def versions(tmp_path_factory):
         for env in ENVS:
             (root / version / "logs" / "ppo_plus").mkdir(parents=True, exist_ok=True)
             for seed in SEEDS:
-                write_run(root / version / "runs", f"{env}__ppo_plus__{seed}__{1765700000 + seed}", PLUS_STEPS,
-                          [value(env, "ppo_plus", seed, k) + offset * SCALE[env] for k in range(1, 6)])
+                write_run(
+                    root / version / "runs",
+                    f"{env}__ppo_plus__{seed}__{1765700000 + seed}",
+                    PLUS_STEPS,
+                    [value(env, "ppo_plus", seed, k) + offset * SCALE[env] for k in range(1, 6)],
+                )
                 (root / version / "logs" / "ppo_plus" / f"{env}__{seed}.done").write_text("cmd\n")
     return root
 
@@ -331,15 +361,29 @@ def compared(sweep, versions, tmp_path_factory):
     figures, plot = [], pr.plot
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(pr, "plot", lambda *a, **k: figures.append(plot(*a, **k)) or figures[-1])
-        written = pr.main([f"v1={versions / 'v1'}", f"v2={versions / 'v2' / 'runs'}", f"m={sweep}", "--name", "cmp",
-                           "--out-dir", str(out), "--resamples", "2000"])
+        written = pr.main(
+            [
+                f"v1={versions / 'v1'}",
+                f"v2={versions / 'v2' / 'runs'}",
+                f"m={sweep}",
+                "--name",
+                "cmp",
+                "--out-dir",
+                str(out),
+                "--resamples",
+                "2000",
+            ]
+        )
     assert len(figures) == 1
     return out, written, figures[0]
 
 
 def test_labelled_sweeps_share_one_table(compared):
     out, written, _ = compared
-    assert written == [out / "cmp.png", out / "cmp.md"] and sorted(p.name for p in out.iterdir()) == ["cmp.md", "cmp.png"]
+    assert written == [out / "cmp.png", out / "cmp.md"] and sorted(p.name for p in out.iterdir()) == [
+        "cmp.md",
+        "cmp.png",
+    ]
     text = (out / "cmp.md").read_text()
     assert text.startswith("# cmp: final")
     cells = table_cells(text, "| exp | Hopper-v5 | dm_control_dog-run-v0 |")
@@ -379,8 +423,12 @@ def test_labelled_sweeps_share_one_figure(compared):
         for line, label in zip(ax.lines, LABELS):
             # the running mean (window 5) of each seed's values, then the mean over the seeds
             exp = label[2:] if label.startswith("m/") else "ppo_plus"
-            expected = (s * np.cumsum(SHAPE) / np.arange(1, 6) + s / 10 * np.mean(SEEDS)
-                        + (s / 2 if exp == "ppo_plus" else 0.0) + OFFSET.get(label, 0.0) * s)
+            expected = (
+                s * np.cumsum(SHAPE) / np.arange(1, 6)
+                + s / 10 * np.mean(SEEDS)
+                + (s / 2 if exp == "ppo_plus" else 0.0)
+                + OFFSET.get(label, 0.0) * s
+            )
             np.testing.assert_array_equal(line.get_xdata(), PLUS_STEPS)
             np.testing.assert_allclose(line.get_ydata(), expected, rtol=1e-6)
     assert len({line.get_color() for line in fig.axes[0].lines}) == len(LABELS)
@@ -390,12 +438,24 @@ def test_labelled_sweeps_filter_unfinished_runs_by_their_own_logs(tmp_path, caps
     for version, finished in (("p1", (1, 2)), ("p2", (1,))):  # p2's seed 2 has no .done in p2/logs (p1's has one)
         (tmp_path / version / "logs" / "ppo").mkdir(parents=True)
         for seed in (1, 2):
-            write_run(tmp_path / version / "runs", f"Hopper-v5__ppo__{seed}__1", PLUS_STEPS,
-                      [10.0 * seed + (100.0 if version == "p2" else 0.0)] * 5)
+            write_run(
+                tmp_path / version / "runs",
+                f"Hopper-v5__ppo__{seed}__1",
+                PLUS_STEPS,
+                [10.0 * seed + (100.0 if version == "p2" else 0.0)] * 5,
+            )
         for seed in finished:
             (tmp_path / version / "logs" / "ppo" / f"Hopper-v5__{seed}.done").write_text("cmd\n")
-    argv = [f"a={tmp_path / 'p1'}", f"b={tmp_path / 'p2'}", "--name", "c", "--out-dir", str(tmp_path),
-            "--resamples", "100"]
+    argv = [
+        f"a={tmp_path / 'p1'}",
+        f"b={tmp_path / 'p2'}",
+        "--name",
+        "c",
+        "--out-dir",
+        str(tmp_path),
+        "--resamples",
+        "100",
+    ]
     pr.main(argv)
     left = [line for line in capsys.readouterr().err.splitlines() if "unfinished" in line]
     assert len(left) == 1 and "left out 1 unfinished run(s)" in left[0] and str(tmp_path / "p2" / "logs") in left[0]
@@ -418,27 +478,34 @@ def test_a_dir_with_an_equals_sign(tmp_path, monkeypatch, capsys):
 
 
 # ---------------------------------------------------------------- CLI errors
-@pytest.mark.parametrize("flags, message", [
-    (["{tmp}/nope"], "does not exist"),
-    (["{tmp}"], "no runs with 'eval/episodic_return'"),
-    (["{tmp}", "--window", "0"], "--window"),
-    (["{tmp}", "--bin-size", "0"], "--bin-size"),
-    (["{tmp}", "a={tmp}", "--name", "x", "--out-dir", "{tmp}"], "not both"),
-    (["a={tmp}", "--out-dir", "{tmp}"], "need --name NAME"),
-    (["{tmp}", "--name", "x"], "--name names the combined outputs of LABEL=DIR"),
-    (["a={tmp}", "b={tmp}", "a={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a' is given more than once"),
-    (["={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label '' must be"),
-    (["a/b={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a/b' must be"),
-    (["a__b={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a__b' must be"),
-    (["a b={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a b' must be"),
-    (["a={tmp}", "--name", "../x", "--out-dir", "{tmp}"], "--name '../x' must be"),
-    (["a={tmp}/nope", "--name", "x", "--out-dir", "{tmp}"], "nope does not exist"),
-    (["a={tmp}", "--name", "x", "--out-dir", "{tmp}"], "no runs with 'eval/episodic_return'"),
-])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["{tmp}/nope"], "does not exist"),
+        (["{tmp}"], "no runs with 'eval/episodic_return'"),
+        (["{tmp}", "--window", "0"], "--window"),
+        (["{tmp}", "--bin-size", "0"], "--bin-size"),
+        (["{tmp}", "a={tmp}", "--name", "x", "--out-dir", "{tmp}"], "not both"),
+        (["a={tmp}", "--out-dir", "{tmp}"], "need --name NAME"),
+        (["{tmp}", "--name", "x"], "--name names the combined outputs of LABEL=DIR"),
+        (["a={tmp}", "b={tmp}", "a={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a' is given more than once"),
+        (["={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label '' must be"),
+        (["a/b={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a/b' must be"),
+        (["a__b={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a__b' must be"),
+        (["a b={tmp}", "--name", "x", "--out-dir", "{tmp}"], "label 'a b' must be"),
+        (["a={tmp}", "--name", "../x", "--out-dir", "{tmp}"], "--name '../x' must be"),
+        (["a={tmp}/nope", "--name", "x", "--out-dir", "{tmp}"], "nope does not exist"),
+        (["a={tmp}", "--name", "x", "--out-dir", "{tmp}"], "no runs with 'eval/episodic_return'"),
+    ],
+)
 def test_one_line_errors(tmp_path, flags, message):
     write_run(tmp_path, "Hopper-v5__ppo__1__1", PLUS_STEPS, np.ones(5), key="charts/episodic_return")
-    proc = subprocess.run([sys.executable, str(ROOT / "plot_results.py"), *[f.format(tmp=tmp_path) for f in flags]],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "plot_results.py"), *[f.format(tmp=tmp_path) for f in flags]],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode != 0
     assert "Traceback" not in proc.stderr
     last = proc.stderr.strip().splitlines()[-1]

@@ -2,6 +2,7 @@
 truncations bootstrap from the true final observation), the presets and every Figure 1 flag, runs on MuJoCo
 and DM-Control, learning, determinism, bad input and save/load. Numbers in comments say why a threshold is
 where it is."""
+
 import math
 from types import SimpleNamespace
 
@@ -9,10 +10,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from gymnasium.wrappers.utils import RunningMeanStd as GymRunningMeanStd
-from torch.distributions import Normal
-
-import ppo_continuous as ppo
 from conftest import (
     assert_one_error_line,
     assert_one_video_per_evaluation,
@@ -23,12 +20,39 @@ from conftest import (
     read_scalars,
     reference_gae,
 )
+from gymnasium.wrappers.utils import RunningMeanStd as GymRunningMeanStd
+from torch.distributions import Normal
 
-TINY = ["--num-steps", "200", "--total-timesteps", "400", "--update-epochs", "2",
-        "--eval-episodes", "1", "--eval-every", "200", "--no-progress-bar", "--no-cuda"]
-LOSS_KEYS = {"losses/value_loss", "losses/policy_loss", "losses/entropy", "losses/old_approx_kl", "losses/approx_kl",
-             "losses/clipfrac", "losses/explained_variance", "charts/learning_rate", "charts/SPS",
-             "eval/episodic_return", "time/rollout_s", "time/update_s"}
+import ppo_continuous as ppo
+
+TINY = [
+    "--num-steps",
+    "200",
+    "--total-timesteps",
+    "400",
+    "--update-epochs",
+    "2",
+    "--eval-episodes",
+    "1",
+    "--eval-every",
+    "200",
+    "--no-progress-bar",
+    "--no-cuda",
+]
+LOSS_KEYS = {
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/entropy",
+    "losses/old_approx_kl",
+    "losses/approx_kl",
+    "losses/clipfrac",
+    "losses/explained_variance",
+    "charts/learning_rate",
+    "charts/SPS",
+    "eval/episodic_return",
+    "time/rollout_s",
+    "time/update_s",
+}
 
 
 def run(*flags):
@@ -58,7 +82,10 @@ def short_episodes(monkeypatch, steps=6):
 # ---------------------------------------------------------------- 1. GAE and the losses
 def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_cut():
     r, v, vn, term, trunc, gamma = gae_case()
-    as_t = lambda x: torch.tensor(x, dtype=torch.float64)
+
+    def as_t(x):
+        return torch.tensor(x, dtype=torch.float64)
+
     for lam in (0.0, 0.7, 0.95, 1.0):
         adv, ret = ppo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, lam)
         ref = reference_gae(r, v, vn, term, trunc, gamma, lam)
@@ -189,8 +216,11 @@ def test_batch_holds_only_real_transitions_and_truncations_keep_the_final_observ
 
     assert len(flat["obs"]) == 600
     # the env got the clipped sample, the batch kept the unclipped one
-    count_real_env_steps(steps, *(flat[k] for k in ("obs", "actions", "rewards", "next_obs", "terminations", "dones")),
-                         env_action=lambda a: np.clip(a.numpy(), -3, 3))
+    count_real_env_steps(
+        steps,
+        *(flat[k] for k in ("obs", "actions", "rewards", "next_obs", "terminations", "dones")),
+        env_action=lambda a: np.clip(a.numpy(), -3, 3),
+    )
     assert (flat["actions"].abs() > 3).any(-1).sum() >= 100
     assert len(episodes) > 0 and all(length <= 6 for _, length, _ in episodes)
 
@@ -202,8 +232,9 @@ def test_final_observation_is_normalised_with_the_statistics_of_the_observation_
     obs_norm = LoggingObsNormalizer(11)
     raw, _ = envs.reset(seed=0)
     obs_norm.update(raw)
-    D, _, _ = ppo.collect_rollout(envs, actor, obs_norm, ppo.RewardNormalizer(2, 0.99), obs_norm.normalize(raw),
-                                  30, "cpu")
+    D, _, _ = ppo.collect_rollout(
+        envs, actor, obs_norm, ppo.RewardNormalizer(2, 0.99), obs_norm.normalize(raw), 30, "cpu"
+    )
     batch_calls = [c for c in obs_norm.calls if len(c[0]) == 2]  # [0]: the reset, [t + 1]: step t
     final_calls = [c for c in obs_norm.calls if len(c[0]) == 1]  # one per ended episode, in (t, env) order
     ended = torch.nonzero(D["dones"]).tolist()
@@ -240,7 +271,10 @@ def test_train_bootstraps_truncations_from_the_final_observation(in_tmp, monkeyp
     ((D, values, next_values, v_obs, v_next_obs),) = captured
     dones, terms = D["dones"].bool(), D["terminations"].bool()
     truncated = dones & ~terms
-    assert truncated.sum() >= 5 and terms.sum() >= 1, (truncated.sum(), terms.sum())  # Hopper falls (termination) or hits the 10-step limit
+    assert truncated.sum() >= 5 and terms.sum() >= 1, (
+        truncated.sum(),
+        terms.sum(),
+    )  # Hopper falls (termination) or hits the 10-step limit
     torch.testing.assert_close(values, v_obs)
     inside = ~dones[:-1]
     assert torch.equal(next_values[:-1][inside], values[1:][inside])  # V(s'_t) = V(s_{t+1}) inside an episode
@@ -250,21 +284,74 @@ def test_train_bootstraps_truncations_from_the_final_observation(in_tmp, monkeyp
 
 
 # ---------------------------------------------------------------- 4. presets and every Figure 1 flag
-@pytest.mark.parametrize("flags, expected", [
-    ([], dict(hidden_size=64, layer_norm=False, num_steps=2048, num_minibatches=32, minibatch_size=64, update_epochs=10)),
-    (["--config", "ours"],  # Table 2, and the authors' launcher's 20 epochs
-     dict(hidden_size=256, layer_norm=True, num_steps=5000, num_minibatches=20, minibatch_size=250, update_epochs=20)),
-    (["--config", "ours", "--hidden-size", "64", "--no-layer-norm", "--num-steps", "1000", "--update-epochs", "3"],
-     dict(hidden_size=64, layer_norm=False, num_steps=1000, num_minibatches=4, minibatch_size=250, update_epochs=3)),
-    (["--num-steps", "1000", "--config", "ours", "--num-minibatches", "10"],
-     dict(hidden_size=256, layer_norm=True, num_steps=1000, num_minibatches=10, minibatch_size=100, update_epochs=20)),
-    (["--minibatch-size", "128"],
-     dict(hidden_size=64, num_steps=2048, num_minibatches=16, minibatch_size=128, update_epochs=10)),
-])
+@pytest.mark.parametrize(
+    "flags, expected",
+    [
+        (
+            [],
+            dict(
+                hidden_size=64,
+                layer_norm=False,
+                num_steps=2048,
+                num_minibatches=32,
+                minibatch_size=64,
+                update_epochs=10,
+            ),
+        ),
+        (
+            ["--config", "ours"],  # Table 2, and the authors' launcher's 20 epochs
+            dict(
+                hidden_size=256,
+                layer_norm=True,
+                num_steps=5000,
+                num_minibatches=20,
+                minibatch_size=250,
+                update_epochs=20,
+            ),
+        ),
+        (
+            [
+                "--config",
+                "ours",
+                "--hidden-size",
+                "64",
+                "--no-layer-norm",
+                "--num-steps",
+                "1000",
+                "--update-epochs",
+                "3",
+            ],
+            dict(
+                hidden_size=64, layer_norm=False, num_steps=1000, num_minibatches=4, minibatch_size=250, update_epochs=3
+            ),
+        ),
+        (
+            ["--num-steps", "1000", "--config", "ours", "--num-minibatches", "10"],
+            dict(
+                hidden_size=256,
+                layer_norm=True,
+                num_steps=1000,
+                num_minibatches=10,
+                minibatch_size=100,
+                update_epochs=20,
+            ),
+        ),
+        (
+            ["--minibatch-size", "128"],
+            dict(hidden_size=64, num_steps=2048, num_minibatches=16, minibatch_size=128, update_epochs=10),
+        ),
+    ],
+)
 def test_presets_and_explicit_flags_override_them(in_tmp, monkeypatch, flags, expected):
     args = ppo.parse_args(flags)
     assert {k: getattr(args, k) for k in expected} == expected
-    assert (args.gae_lambda, args.learning_rate, args.norm_obs, args.norm_reward, args.norm_adv) == (0.95, 3e-4, True, True, True)
+    assert (args.gae_lambda, args.learning_rate, args.norm_obs, args.norm_reward, args.norm_adv) == (
+        0.95,
+        3e-4,
+        True,
+        True,
+        True,
+    )
     # and train gets them: one update is update_epochs x num_minibatches Adam steps on minibatches of minibatch_size
     steps, sizes, policy_loss = [], [], ppo.ppo_policy_loss
 
@@ -275,8 +362,9 @@ def test_presets_and_explicit_flags_override_them(in_tmp, monkeypatch, flags, ex
 
     monkeypatch.setattr(ppo, "optim", SimpleNamespace(Adam=SpyAdam))
     monkeypatch.setattr(ppo, "ppo_policy_loss", lambda *a: sizes.append(len(a[0])) or policy_loss(*a))
-    out = ppo.main([*flags, "--total-timesteps", str(args.num_steps), "--eval-episodes", "1", "--no-progress-bar",
-                    "--no-cuda"])
+    out = ppo.main(
+        [*flags, "--total-timesteps", str(args.num_steps), "--eval-episodes", "1", "--no-progress-bar", "--no-cuda"]
+    )
     assert len(steps) == expected["update_epochs"] * expected["num_minibatches"] and set(sizes) == {args.minibatch_size}
     check_run(out, args.hidden_size, 4 if args.layer_norm else 0)
 
@@ -304,18 +392,29 @@ def test_every_figure1_flag_changes_what_it_names(in_tmp, monkeypatch, name):
     seen = {"lam": set(), "norm_adv": set(), "clip_vloss": set(), "minibatch": set()}  # what train() hands on
     gae, policy_loss, value_loss = ppo.gae, ppo.ppo_policy_loss, ppo.value_loss
     monkeypatch.setattr(ppo, "gae", lambda *a: seen["lam"].add(a[-1]) or gae(*a))
-    monkeypatch.setattr(ppo, "ppo_policy_loss", lambda *a: seen["norm_adv"].add(a[-1])
-                        or seen["minibatch"].add(len(a[0])) or policy_loss(*a))
+    monkeypatch.setattr(
+        ppo,
+        "ppo_policy_loss",
+        lambda *a: seen["norm_adv"].add(a[-1]) or seen["minibatch"].add(len(a[0])) or policy_loss(*a),
+    )
     monkeypatch.setattr(ppo, "value_loss", lambda *a: seen["clip_vloss"].add(a[-1]) or value_loss(*a))
     out = run(*FLAGS[name])
-    assert seen == {"lam": {{"lambda-0.7": 0.7, "lambda-0": 0.0}.get(name, 0.95)}, "norm_adv": {name != "no-norm-adv"},
-                    "clip_vloss": {name != "no-clip-vloss"},
-                    "minibatch": {{"minibatch-size": 100, "num-minibatches": 25}.get(name, 50)}}
+    assert seen == {
+        "lam": {{"lambda-0.7": 0.7, "lambda-0": 0.0}.get(name, 0.95)},
+        "norm_adv": {name != "no-norm-adv"},
+        "clip_vloss": {name != "no-clip-vloss"},
+        "minibatch": {{"minibatch-size": 100, "num-minibatches": 25}.get(name, 50)},
+    }
     scalars = check_run(out, hidden=32 if name == "hidden-size" else 64, layer_norms=4 if name == "layer-norm" else 0)
     assert [s for s, _ in scalars["losses/value_loss"]] == ([100, 200, 300, 400] if name == "num-steps" else [200, 400])
     lrs = [v for _, v in scalars["charts/learning_rate"]]
-    assert lrs == pytest.approx([3e-4, 3e-4] if name == "no-anneal-lr" else [3e-4, 1.5e-4] if name != "num-steps"
-                                else [3e-4, 2.25e-4, 1.5e-4, 0.75e-4])
+    assert lrs == pytest.approx(
+        [3e-4, 3e-4]
+        if name == "no-anneal-lr"
+        else [3e-4, 1.5e-4]
+        if name != "num-steps"
+        else [3e-4, 2.25e-4, 1.5e-4, 0.75e-4]
+    )
     assert out.obs_norm.enabled == (name != "no-norm-obs") and out.reward_norm.enabled == (name != "no-norm-reward")
     assert (out.obs_norm.count > 400) == (name != "no-norm-obs")  # 401 observations seen, or none
     assert (out.reward_norm.count > 400) == (name != "no-norm-reward")
@@ -345,9 +444,24 @@ def test_learns_inverted_pendulum(in_tmp):
     """Seeded short run: the deterministic policy must balance for 900+ of 1000 steps at the end (seen: 1000 from
     12k steps on, for seeds 1, 2 and 3; random policy: ~5 steps; the same run with a sign-flipped surrogate
     stays at 2, checked by hand, see README)."""
-    out = ppo.main(["--env-id", "InvertedPendulum-v5", "--num-steps", "1000", "--minibatch-size", "100",
-                    "--total-timesteps", "20000", "--eval-every", "4000", "--eval-episodes", "3",
-                    "--no-progress-bar", "--no-cuda"])
+    out = ppo.main(
+        [
+            "--env-id",
+            "InvertedPendulum-v5",
+            "--num-steps",
+            "1000",
+            "--minibatch-size",
+            "100",
+            "--total-timesteps",
+            "20000",
+            "--eval-every",
+            "4000",
+            "--eval-episodes",
+            "3",
+            "--no-progress-bar",
+            "--no-cuda",
+        ]
+    )
     assert out.eval_history[-1][1] >= 900, out.eval_history
 
 
@@ -357,17 +471,23 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------- 8. bad input
-@pytest.mark.parametrize("flags, message", [
-    (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
-    (["--env-id", "CartPole-v1"], "Discrete action space"),
-    (["--num-minibatches", "30"], "--num-steps 2048 is not --num-minibatches 30 minibatches of --minibatch-size 68"),
-    (["--minibatch-size", "64", "--num-minibatches", "4"], "is not --num-minibatches 4 minibatches"),
-    (["--gae-lambda", "1.5"], "--gae-lambda must lie in [0, 1]"),
-    (["--num-minibatches", "0"], "--minibatch-size, --num-minibatches and --num-envs must be positive"),
-    (["--num-envs", "0"], "--minibatch-size, --num-minibatches and --num-envs must be positive"),
-    (["--num-steps", "64", "--minibatch-size", "1"], "--norm-adv needs --minibatch-size 2 or more"),
-    (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
-])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
+        (["--env-id", "CartPole-v1"], "Discrete action space"),
+        (
+            ["--num-minibatches", "30"],
+            "--num-steps 2048 is not --num-minibatches 30 minibatches of --minibatch-size 68",
+        ),
+        (["--minibatch-size", "64", "--num-minibatches", "4"], "is not --num-minibatches 4 minibatches"),
+        (["--gae-lambda", "1.5"], "--gae-lambda must lie in [0, 1]"),
+        (["--num-minibatches", "0"], "--minibatch-size, --num-minibatches and --num-envs must be positive"),
+        (["--num-envs", "0"], "--minibatch-size, --num-minibatches and --num-envs must be positive"),
+        (["--num-steps", "64", "--minibatch-size", "1"], "--norm-adv needs --minibatch-size 2 or more"),
+        (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
+    ],
+)
 def test_bad_input_gives_one_clear_error_line(flags, message):
     assert_one_error_line("ppo_continuous.py", [*flags, "--total-timesteps", "10000"], message)
 
@@ -394,7 +514,9 @@ def test_saved_model_restores_the_normaliser_and_reproduces_the_deterministic_ev
 
 # ---------------------------------------------------------------- video and wandb
 def test_capture_video_writes_one_mp4_per_evaluation(in_tmp):
-    assert_one_video_per_evaluation(run, in_tmp, "--env-id", "InvertedPendulum-v5")  # its untrained policy falls within ~40 frames
+    assert_one_video_per_evaluation(
+        run, in_tmp, "--env-id", "InvertedPendulum-v5"
+    )  # its untrained policy falls within ~40 frames
 
 
 def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):

@@ -1,32 +1,63 @@
 """Tests of ppo_plus_continuous.py: the math (log-prob, targets, soft GAE), the data path (no reset
 transitions, truncation bootstraps), every ablation flag, runs on MuJoCo and DM-Control, learning,
 determinism, bad input and save/load. Numbers in comments say why a threshold is where it is."""
+
 import math
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from torch.distributions import Normal, TanhTransform, TransformedDistribution
-
-import ppo_plus_continuous as ppo
 from conftest import (
     assert_one_error_line,
-    gae_case,
-    reference_gae,
     assert_one_video_per_evaluation,
     assert_same_seed_gives_identical_metrics,
     count_real_env_steps,
+    gae_case,
     offline_wandb_log,
     read_scalars,
+    reference_gae,
 )
+from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
-TINY = ["--num-steps", "200", "--minibatch-size", "50", "--buffer-size", "400", "--total-timesteps", "400",
-        "--update-epochs", "2", "--eval-episodes", "1", "--eval-every", "200", "--num-action-samples", "2",
-        "--hidden-size", "64", "--no-progress-bar", "--no-cuda"]
-LOSS_KEYS = {"losses/qf_loss", "losses/qf_values", "losses/policy_loss", "losses/approx_kl", "losses/clipfrac",
-             "losses/alpha", "losses/entropy", "charts/SPS", "eval/episodic_return", "time/critic_step_ms",
-             "losses/explained_variance", "charts/critic_minibatches"}
+import ppo_plus_continuous as ppo
+
+TINY = [
+    "--num-steps",
+    "200",
+    "--minibatch-size",
+    "50",
+    "--buffer-size",
+    "400",
+    "--total-timesteps",
+    "400",
+    "--update-epochs",
+    "2",
+    "--eval-episodes",
+    "1",
+    "--eval-every",
+    "200",
+    "--num-action-samples",
+    "2",
+    "--hidden-size",
+    "64",
+    "--no-progress-bar",
+    "--no-cuda",
+]
+LOSS_KEYS = {
+    "losses/qf_loss",
+    "losses/qf_values",
+    "losses/policy_loss",
+    "losses/approx_kl",
+    "losses/clipfrac",
+    "losses/alpha",
+    "losses/entropy",
+    "charts/SPS",
+    "eval/episodic_return",
+    "time/critic_step_ms",
+    "losses/explained_variance",
+    "charts/critic_minibatches",
+}
 
 
 def run(*flags):
@@ -95,18 +126,28 @@ def test_soft_rewards_targets_and_temperature_do_not_depend_on_the_action_bounds
     logs the same alpha, entropy, Q values, critic loss and advantages (Humanoid-v5 has +-0.4 on 17 dims)."""
     runs, make_env = [], ppo.make_env
     for low in (-1.0, -0.4):
-        rescale = lambda env_id, render_mode=None, low=low: gym.wrappers.RescaleAction(
-            make_env(env_id, render_mode), np.float32(low), np.float32(-low))
+
+        def rescale(env_id, render_mode=None, low=low):
+            return gym.wrappers.RescaleAction(make_env(env_id, render_mode), np.float32(low), np.float32(-low))
+
         monkeypatch.setattr(ppo, "make_env", rescale)
         (in_tmp / str(low)).mkdir()
         monkeypatch.chdir(in_tmp / str(low))  # runs started within one second share a run name
         out = run("--total-timesteps", "600", "--seed", "2")
         assert out.actor.action_scale[0].item() == pytest.approx(-low)
         runs.append(read_scalars(out.run_dir))
-    for key in ("losses/alpha", "losses/entropy", "losses/qf_values", "losses/qf_loss", "losses/advantage_mean",
-                "losses/policy_loss", "eval/episodic_return"):
-        np.testing.assert_allclose([v for _, v in runs[1][key]], [v for _, v in runs[0][key]], rtol=1e-4, atol=1e-5,
-                                   err_msg=key)
+    for key in (
+        "losses/alpha",
+        "losses/entropy",
+        "losses/qf_values",
+        "losses/qf_loss",
+        "losses/advantage_mean",
+        "losses/policy_loss",
+        "eval/episodic_return",
+    ):
+        np.testing.assert_allclose(
+            [v for _, v in runs[1][key]], [v for _, v in runs[0][key]], rtol=1e-4, atol=1e-5, err_msg=key
+        )
 
 
 # ---------------------------------------------------------------- 2. no bogus transitions
@@ -130,7 +171,8 @@ def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_obser
 # ---------------------------------------------------------------- 3. soft GAE and eq. 5
 def authors_soft_gae(alpha_logp, r, v, v_next, term, trunc, gamma, lam):
     """The authors' estimator as a plain per-env loop: GAE over the soft TD residuals on V alone,
-    delta_t = r_t - alpha log pi_t + gamma (1 - term_t) V(s'_t) - V(s_t), A_t = delta_t + gamma lam (1 - done_t) A_{t+1},
+    delta_t = r_t - alpha log pi_t + gamma (1 - term_t) V(s'_t) - V(s_t),
+    A_t = delta_t + gamma lam (1 - done_t) A_{t+1},
     with our truncation handling (a truncated step bootstraps from V(s'_t) instead of getting advantage 0)."""
     T, N = r.shape
     adv = np.zeros((T, N))
@@ -148,16 +190,23 @@ def authors_soft_gae(alpha_logp, r, v, v_next, term, trunc, gamma, lam):
 def test_soft_gae_is_the_authors_gae_over_v_with_terminations_truncations_and_the_rollout_cut(lam):
     r, v, vn, term, trunc, gamma = gae_case()
     q, alp = np.random.default_rng(1).normal(size=(2, *r.shape))
-    as_t = lambda x: torch.tensor(x, dtype=torch.float64)
-    ours = ppo.soft_gae(as_t(q), as_t(alp), as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)),
-                        gamma, lam)
-    np.testing.assert_allclose(ours.numpy(), authors_soft_gae(alp, r, v, vn, term, trunc, gamma, lam), rtol=1e-12,
-                               atol=1e-12)
+
+    def as_t(x):
+        return torch.tensor(x, dtype=torch.float64)
+
+    ours = ppo.soft_gae(
+        as_t(q), as_t(alp), as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, lam
+    )
+    np.testing.assert_allclose(
+        ours.numpy(), authors_soft_gae(alp, r, v, vn, term, trunc, gamma, lam), rtol=1e-12, atol=1e-12
+    )
     # the same as standard GAE on the soft reward r - alpha log pi, in return form; Q(s_t, a_t) plays no part
-    np.testing.assert_allclose(ours.numpy(), reference_gae(r - alp, v, vn, term, trunc, gamma, lam), rtol=1e-12,
-                               atol=1e-12)
-    other_q = ppo.soft_gae(as_t(q + 5.0), as_t(alp), as_t(r), as_t(v), as_t(vn), as_t(term),
-                           as_t(np.maximum(term, trunc)), gamma, lam)
+    np.testing.assert_allclose(
+        ours.numpy(), reference_gae(r - alp, v, vn, term, trunc, gamma, lam), rtol=1e-12, atol=1e-12
+    )
+    other_q = ppo.soft_gae(
+        as_t(q + 5.0), as_t(alp), as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, lam
+    )
     assert torch.equal(other_q, ours)
     # the last step of env 1 continues nothing: its advantage is the one-step soft TD error
     assert ours[-1, 1].item() == pytest.approx(r[-1, 1] - alp[-1, 1] + gamma * vn[-1, 1] - v[-1, 1])
@@ -174,19 +223,20 @@ def test_lambda_zero_is_eq5_on_fixed_critics():
         torch.manual_seed(1)
         values = ppo.soft_values(critics, actor, obs, alpha, 10)
         noise = torch.rand(6, 1)
-        adv = ppo.soft_gae(q_taken, alpha * logp, noise, values, noise, torch.zeros(6, 1),
-                           torch.zeros(6, 1), 0.99, 0.0)
+        adv = ppo.soft_gae(q_taken, alpha * logp, noise, values, noise, torch.zeros(6, 1), torch.zeros(6, 1), 0.99, 0.0)
         # eq. 5 written out: mean_i Q_i(s,a) - alpha log pi(a|s) - E_a'[mean_i Q_i(s,a') - alpha log pi(a'|s)]
         torch.manual_seed(1)
         u2, logp2 = actor.sample(obs, 10)
-        baseline = torch.stack([critics(obs, actor.squash(u2[k])).mean(0) - alpha * logp2[k] for k in range(10)]).mean(0)
+        baseline = torch.stack([critics(obs, actor.squash(u2[k])).mean(0) - alpha * logp2[k] for k in range(10)]).mean(
+            0
+        )
         eq5 = q_taken - alpha * logp - baseline
     torch.testing.assert_close(adv, eq5)
 
 
 def test_critic_targets_are_per_critic_soft_targets_and_min_target_takes_the_min():
     actor, critics = tiny_nets()
-    next_obs, rewards, terms = torch.randn(8, 3), torch.randn(8), torch.tensor([0., 1.] * 4)
+    next_obs, rewards, terms = torch.randn(8, 3), torch.randn(8), torch.tensor([0.0, 1.0] * 4)
     alpha = torch.tensor(0.2)
     torch.manual_seed(5)
     independent = ppo.critic_targets(critics, actor, next_obs, rewards, terms, 0.9, alpha, min_target=False)
@@ -222,8 +272,10 @@ def test_critic_minibatches_have_a_floor_drawn_with_replacement():
     assert ppo.critic_minibatches(5000, 250, 0, "cpu").shape == (20, 250)  # --min-critic-minibatches 0: no floor
 
 
-@pytest.mark.parametrize("flags, per_update", [([], [6, 8, 8]), (["--no-off-policy-critic"], [6, 6, 6]),
-                                               (["--min-critic-minibatches", "0"], [4, 8, 8])])
+@pytest.mark.parametrize(
+    "flags, per_update",
+    [([], [6, 8, 8]), (["--no-off-policy-critic"], [6, 6, 6]), (["--min-critic-minibatches", "0"], [4, 8, 8])],
+)
 def test_critic_steps_per_epoch_follow_the_floor(in_tmp, monkeypatch, flags, per_update):
     """TINY: rollouts of 200, minibatches of 50, B of 400, 2 epochs; a floor of 6 minibatches beats 200 // 50 = 4."""
     calls, critic_targets = [], ppo.critic_targets
@@ -235,8 +287,9 @@ def test_critic_steps_per_epoch_follow_the_floor(in_tmp, monkeypatch, flags, per
 
 
 @pytest.mark.parametrize("entropy_per_dim, alpha_moves", [(-0.3, "down"), (-0.8, "up")])
-def test_temperature_is_tuned_towards_minus_half_a_nat_per_action_dim(in_tmp, monkeypatch, entropy_per_dim,
-                                                                      alpha_moves):
+def test_temperature_is_tuned_towards_minus_half_a_nat_per_action_dim(
+    in_tmp, monkeypatch, entropy_per_dim, alpha_moves
+):
     """An actor whose entropy is pinned at entropy_per_dim nats of tanh(u) per dimension: alpha must fall above the
     default target -0.5 * action_dim and rise below it (a target of -1.0 per dim would make both fall)."""
     init = ppo.Actor.__init__
@@ -247,6 +300,7 @@ def test_temperature_is_tuned_towards_minus_half_a_nat_per_action_dim(in_tmp, mo
         with torch.no_grad():  # mean 0 and a small std: tanh(u) ~ u, entropy ~ 0.5 log(2 pi e) + log std per dim
             last.weight.zero_()
             last.bias[..., act_dim:] = entropy_per_dim - 0.5 * math.log(2 * math.pi * math.e)
+
     monkeypatch.setattr(ppo.Actor, "__init__", pinned)
     out = run("--total-timesteps", "200", "--learning-rate", "1e-5")
     entropy = read_scalars(out.run_dir)["losses/entropy"][0][1]
@@ -255,9 +309,26 @@ def test_temperature_is_tuned_towards_minus_half_a_nat_per_action_dim(in_tmp, mo
 
 
 def test_explained_variance_is_logged_and_rises_as_the_critics_fit(in_tmp):
-    out = ppo.main(["--env-id", "InvertedPendulum-v5", "--num-steps", "1000", "--minibatch-size", "100",
-                    "--buffer-size", "10000", "--total-timesteps", "5000", "--eval-every", "5000",
-                    "--eval-episodes", "1", "--no-progress-bar", "--no-cuda"])
+    out = ppo.main(
+        [
+            "--env-id",
+            "InvertedPendulum-v5",
+            "--num-steps",
+            "1000",
+            "--minibatch-size",
+            "100",
+            "--buffer-size",
+            "10000",
+            "--total-timesteps",
+            "5000",
+            "--eval-every",
+            "5000",
+            "--eval-episodes",
+            "1",
+            "--no-progress-bar",
+            "--no-cuda",
+        ]
+    )
     ev = [v for _, v in read_scalars(out.run_dir)["losses/explained_variance"]]
     assert len(ev) == 5 and all(v <= 1.0 for v in ev)
     assert max(ev[2:]) > 0.5 and max(ev[2:]) > ev[0]
@@ -297,8 +368,11 @@ def test_every_ablation_runs_and_logs(in_tmp, monkeypatch, env_id, name):
     monkeypatch.setattr(ppo, "make_vector_env", lambda *a: seen["num_envs"].add(a[-1]) or make_vector_env(*a))
     out = run("--env-id", env_id, "--total-timesteps", "600", *ABLATIONS[name])
     # lam 1.0: the soft return of losses/explained_variance
-    assert seen == {"lam": {0.0 if name == "no-gae" else 0.5, 1.0}, "min_target": {name == "min-target"},
-                    "num_envs": {2 if name == "two-envs" else 1}}
+    assert seen == {
+        "lam": {0.0 if name == "no-gae" else 0.5, 1.0},
+        "min_target": {name == "min-target"},
+        "num_envs": {2 if name == "two-envs" else 1},
+    }
     scalars = read_scalars(out.run_dir)
     assert LOSS_KEYS <= set(scalars)
     assert [s for s, _ in scalars["losses/qf_loss"]] == [200, 400, 600]
@@ -345,9 +419,26 @@ def test_fixed_alpha_stays_fixed(in_tmp):
 def test_learns_inverted_pendulum(in_tmp):
     """Seeded short run: the deterministic policy must balance for 500+ steps (random policy: ~5 steps;
     the run with a sign-flipped surrogate stays far below, checked once by hand, see README)."""
-    out = ppo.main(["--env-id", "InvertedPendulum-v5", "--num-steps", "1000", "--minibatch-size", "100",
-                    "--buffer-size", "10000", "--total-timesteps", "12000", "--eval-every", "2000",
-                    "--eval-episodes", "5", "--no-progress-bar", "--no-cuda"])
+    out = ppo.main(
+        [
+            "--env-id",
+            "InvertedPendulum-v5",
+            "--num-steps",
+            "1000",
+            "--minibatch-size",
+            "100",
+            "--buffer-size",
+            "10000",
+            "--total-timesteps",
+            "12000",
+            "--eval-every",
+            "2000",
+            "--eval-episodes",
+            "5",
+            "--no-progress-bar",
+            "--no-cuda",
+        ]
+    )
     assert max(ret for _, ret in out.eval_history) >= 500
 
 
@@ -357,15 +448,18 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------- 8. bad input
-@pytest.mark.parametrize("flags, message", [
-    (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
-    (["--env-id", "CartPole-v1"], "Discrete action space"),
-    (["--buffer-size", "0"], "--buffer-size 0 must hold at least one rollout"),
-    (["--num-steps", "5001"], "not divisible into minibatches"),
-    (["--min-target", "--num-critics", "1"], "--min-target needs"),
-    (["--num-steps", "0"], "--minibatch-size, --num-envs and --num-steps must be positive"),
-    (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
-])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
+        (["--env-id", "CartPole-v1"], "Discrete action space"),
+        (["--buffer-size", "0"], "--buffer-size 0 must hold at least one rollout"),
+        (["--num-steps", "5001"], "not divisible into minibatches"),
+        (["--min-target", "--num-critics", "1"], "--min-target needs"),
+        (["--num-steps", "0"], "--minibatch-size, --num-envs and --num-steps must be positive"),
+        (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
+    ],
+)
 def test_bad_input_gives_one_clear_error_line(flags, message):
     assert_one_error_line("ppo_plus_continuous.py", [*flags, "--total-timesteps", "10000"], message)
 

@@ -2,6 +2,7 @@
 critic and the fast update against a plain CleanRL-shaped one, the data path (no reset transitions, truncation
 bootstraps), delayed policy updates, runs on MuJoCo and DM-Control, learning, determinism, bad input, save/load.
 Numbers in comments say why a threshold is where it is."""
+
 import math
 import sys
 
@@ -9,9 +10,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
-
-import sac_continuous as sac
 from conftest import (
     ROOT,
     assert_one_error_line,
@@ -21,15 +19,45 @@ from conftest import (
     offline_wandb_log,
     read_scalars,
 )
+from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
+
+import sac_continuous as sac
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import sac_speed  # noqa: E402  (the plain CleanRL-shaped update the benchmark times)
 
-TINY = ["--total-timesteps", "300", "--learning-starts", "100", "--batch-size", "32", "--hidden-size", "32",
-        "--eval-every", "200", "--eval-episodes", "1", "--log-every", "50", "--no-progress-bar", "--no-cuda"]
-LOSS_KEYS = {"losses/qf1_values", "losses/qf2_values", "losses/qf1_loss", "losses/qf2_loss", "losses/qf_loss",
-             "losses/actor_loss", "losses/alpha", "losses/alpha_loss", "charts/SPS", "charts/SPS_after_warmup",
-             "eval/episodic_return", "eval/episodic_return_std"}
+TINY = [
+    "--total-timesteps",
+    "300",
+    "--learning-starts",
+    "100",
+    "--batch-size",
+    "32",
+    "--hidden-size",
+    "32",
+    "--eval-every",
+    "200",
+    "--eval-episodes",
+    "1",
+    "--log-every",
+    "50",
+    "--no-progress-bar",
+    "--no-cuda",
+]
+LOSS_KEYS = {
+    "losses/qf1_values",
+    "losses/qf2_values",
+    "losses/qf1_loss",
+    "losses/qf2_loss",
+    "losses/qf_loss",
+    "losses/actor_loss",
+    "losses/alpha",
+    "losses/alpha_loss",
+    "charts/SPS",
+    "charts/SPS_after_warmup",
+    "eval/episodic_return",
+    "eval/episodic_return_std",
+}
 
 
 def run(*flags):
@@ -53,9 +81,13 @@ def plain_and_fast(obs_dim=5, act_dim=2, hidden=32, seed=0):
 
 def random_batch(n=64, obs_dim=5, act_dim=2, seed=1):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(n, obs_dim, generator=g), 4 * torch.rand(n, act_dim, generator=g) - 2,
-            torch.randn(n, generator=g), torch.randn(n, obs_dim, generator=g),
-            (torch.rand(n, generator=g) < 0.3).float())
+    return (
+        torch.randn(n, obs_dim, generator=g),
+        4 * torch.rand(n, act_dim, generator=g) - 2,
+        torch.randn(n, generator=g),
+        torch.randn(n, obs_dim, generator=g),
+        (torch.rand(n, generator=g) < 0.3).float(),
+    )
 
 
 # ---------------------------------------------------------------- 1. log-prob
@@ -80,8 +112,9 @@ def test_log_prob_equals_torch_tanh_transformed_normal_with_rescaling():
     mean, log_std = torch.randn(500, 2), torch.rand(500, 2) - 1.0
     u = torch.rand(500, 2) * 4 - 2  # |u| < 2, where the reference's atanh is exact to float64
     ours = sac.tanh_log_prob(mean, log_std, u, scale)
-    dist = TransformedDistribution(Normal(mean.double(), log_std.double().exp()),
-                                   [TanhTransform(), AffineTransform(bias.double(), scale.double())])
+    dist = TransformedDistribution(
+        Normal(mean.double(), log_std.double().exp()), [TanhTransform(), AffineTransform(bias.double(), scale.double())]
+    )
     reference = dist.log_prob(bias + scale * torch.tanh(u.double())).sum(-1)
     assert torch.allclose(ours.double(), reference, atol=1e-5)
 
@@ -229,9 +262,13 @@ def test_target_entropy_scale_sets_where_the_temperature_goes(scale, alpha_moves
 
 
 def test_delayed_policy_updates_count_as_cleanrl(in_tmp):
-    # updates at global steps 101..299 (199 critic steps); at the 99 even ones (102..298), 2 actor and 2 alpha steps each
+    # updates at global steps 101..299 (199 critic steps);
+    # at the 99 even ones (102..298), 2 actor and 2 alpha steps each
     out = run()
-    steps = lambda opt: next(iter(opt.state.values()))["step"].item()
+
+    def steps(opt):
+        return next(iter(opt.state.values()))["step"].item()
+
     L = out.learner
     assert (steps(L.q_optimizer), steps(L.actor_optimizer), steps(L.a_optimizer)) == (199, 198, 198)
     out = run("--no-autotune", "--alpha", "0.1", "--policy-frequency", "3")
@@ -275,8 +312,24 @@ def test_evaluation_follows_the_ppo_plus_protocol(monkeypatch):
 
 
 # ---------------------------------------------------------------- 6. learning
-LEARN = ["--env-id", "Pendulum-v1", "--hidden-size", "64", "--batch-size", "128", "--learning-starts", "500",
-         "--total-timesteps", "4000", "--eval-every", "500", "--eval-episodes", "3", "--no-progress-bar", "--no-cuda"]
+LEARN = [
+    "--env-id",
+    "Pendulum-v1",
+    "--hidden-size",
+    "64",
+    "--batch-size",
+    "128",
+    "--learning-starts",
+    "500",
+    "--total-timesteps",
+    "4000",
+    "--eval-every",
+    "500",
+    "--eval-episodes",
+    "3",
+    "--no-progress-bar",
+    "--no-cuda",
+]
 
 
 def test_learns_pendulum(in_tmp):
@@ -293,15 +346,18 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------- 8. bad input
-@pytest.mark.parametrize("flags, message", [
-    (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
-    (["--env-id", "CartPole-v1"], "Discrete action space"),
-    (["--learning-starts", "20000"], "must exceed --learning-starts 20000"),
-    (["--buffer-size", "100"], "--buffer-size 100 must hold one batch"),
-    (["--tau", "0"], "--tau must lie in (0, 1]"),
-    (["--num-envs", "4", "--total-timesteps", "104", "--learning-starts", "100"], "no update would run"),
-    (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
-])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
+        (["--env-id", "CartPole-v1"], "Discrete action space"),
+        (["--learning-starts", "20000"], "must exceed --learning-starts 20000"),
+        (["--buffer-size", "100"], "--buffer-size 100 must hold one batch"),
+        (["--tau", "0"], "--tau must lie in (0, 1]"),
+        (["--num-envs", "4", "--total-timesteps", "104", "--learning-starts", "100"], "no update would run"),
+        (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
+    ],
+)
 def test_bad_input_gives_one_clear_error_line(flags, message):
     assert_one_error_line("sac_continuous.py", ["--total-timesteps", "10000", *flags], message)
 

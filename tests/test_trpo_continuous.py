@@ -1,7 +1,9 @@
-"""Tests of trpo_continuous.py: conjugate gradient, the Fisher-vector product against explicit matrices, one trust-region
-step (KL bound, improvement, rejection), GAE and the data path (no reset transitions, truncations bootstrap from the
-true final observation), the normaliser, runs on MuJoCo and DM-Control, --config paper (CleanRL PR 435's loop),
-learning, determinism, bad input and save/load. Numbers in comments say why a threshold is where it is."""
+"""Tests of trpo_continuous.py: conjugate gradient, the Fisher-vector product against explicit matrices, one
+trust-region step (KL bound, improvement, rejection), GAE and the data path (no reset transitions, truncations
+bootstrap from the true final observation), the normaliser, runs on MuJoCo and DM-Control, --config paper
+(CleanRL PR 435's loop), learning, determinism, bad input and save/load. Numbers in comments say why a threshold
+is where it is."""
+
 import copy
 import math
 from types import SimpleNamespace
@@ -10,10 +12,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from torch.distributions import Normal, kl_divergence
-from torch.nn.utils import parameters_to_vector
-
-import trpo_continuous as trpo
 from conftest import (
     assert_one_error_line,
     assert_one_video_per_evaluation,
@@ -24,11 +22,40 @@ from conftest import (
     read_scalars,
     reference_gae,
 )
+from torch.distributions import Normal, kl_divergence
+from torch.nn.utils import parameters_to_vector
 
-TINY = ["--num-steps", "256", "--minibatch-size", "64", "--total-timesteps", "512", "--vf-epochs", "2",
-        "--eval-episodes", "1", "--eval-every", "256", "--hidden-size", "16", "--no-progress-bar", "--no-cuda"]
-LOSS_KEYS = {"losses/kl", "losses/surrogate_improvement", "losses/line_search_steps", "losses/line_search_accepted",
-             "losses/value_loss", "losses/policy_objective", "losses/std", "charts/SPS", "eval/episodic_return"}
+import trpo_continuous as trpo
+
+TINY = [
+    "--num-steps",
+    "256",
+    "--minibatch-size",
+    "64",
+    "--total-timesteps",
+    "512",
+    "--vf-epochs",
+    "2",
+    "--eval-episodes",
+    "1",
+    "--eval-every",
+    "256",
+    "--hidden-size",
+    "16",
+    "--no-progress-bar",
+    "--no-cuda",
+]
+LOSS_KEYS = {
+    "losses/kl",
+    "losses/surrogate_improvement",
+    "losses/line_search_steps",
+    "losses/line_search_accepted",
+    "losses/value_loss",
+    "losses/policy_objective",
+    "losses/std",
+    "charts/SPS",
+    "eval/episodic_return",
+}
 
 
 def run(*flags):
@@ -52,8 +79,9 @@ def fixed_batch(seed=0, n=1024, obs_dim=3, act_dim=2, hidden=16):
 
 
 def step(actor, obs, u, logp, adv, max_kl=0.01, damping=0.1):
-    return trpo.trpo_step(actor, obs, u, logp, adv, max_kl, damping, cg_iters=15, line_search_steps=10,
-                          line_search_shrink=0.8)
+    return trpo.trpo_step(
+        actor, obs, u, logp, adv, max_kl, damping, cg_iters=15, line_search_steps=10, line_search_shrink=0.8
+    )
 
 
 def policy_stats(actor, old_actor, obs, u, logp, adv):
@@ -75,11 +103,16 @@ def test_conjugate_gradient_solves_a_random_spd_system():
     assert (A @ x - b).norm() / b.norm() < 1e-8
     torch.testing.assert_close(x, exact, rtol=1e-6, atol=1e-8)
     # CG minimises the A-norm of the error over growing Krylov spaces: it can only shrink with more iterations
-    errors = [((x_k - exact) @ A @ (x_k - exact)).item()
-              for x_k in (trpo.conjugate_gradient(lambda v: A @ v, b, iters=k, tol=0.0) for k in range(1, 16))]
+    errors = [
+        ((x_k - exact) @ A @ (x_k - exact)).item()
+        for x_k in (trpo.conjugate_gradient(lambda v: A @ v, b, iters=k, tol=0.0) for k in range(1, 16))
+    ]
     assert all(later <= earlier * (1 + 1e-9) for earlier, later in zip(errors, errors[1:]))
     assert errors[-1] < 0.2 * errors[0]
-    assert torch.equal(trpo.conjugate_gradient(lambda v: A @ v, torch.zeros(30, dtype=torch.float64), 15), torch.zeros(30, dtype=torch.float64))
+    assert torch.equal(
+        trpo.conjugate_gradient(lambda v: A @ v, torch.zeros(30, dtype=torch.float64), 15),
+        torch.zeros(30, dtype=torch.float64),
+    )
 
 
 def test_mean_kl_matches_torch_distributions():
@@ -108,8 +141,10 @@ def test_fisher_vector_product_equals_the_explicit_kl_hessian_and_the_gaussian_f
     # the Fisher matrix of a diagonal Gaussian: E_s[J_mu^T diag(1 / sigma^2) J_mu + 2 J_logstd^T J_logstd]
     J_mean = torch.autograd.functional.jacobian(lambda th: policy_at(th)[0], theta0)
     J_log_std = torch.autograd.functional.jacobian(lambda th: policy_at(th)[1], theta0)
-    fisher = (torch.einsum("bap,ba,baq->pq", J_mean, (-2 * s0).exp(), J_mean)
-              + 2 * torch.einsum("bap,baq->pq", J_log_std, J_log_std)) / len(obs)
+    fisher = (
+        torch.einsum("bap,ba,baq->pq", J_mean, (-2 * s0).exp(), J_mean)
+        + 2 * torch.einsum("bap,baq->pq", J_log_std, J_log_std)
+    ) / len(obs)
     torch.testing.assert_close(hessian, fisher)
     assert hessian.abs().max() > 0.05  # not a trivially zero matrix
 
@@ -171,10 +206,15 @@ def test_the_line_search_backtracks_on_either_criterion():
 # ---------------------------------------------------------------- 3. GAE, the data path, the normaliser
 def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_cut():
     r, v, vn, term, trunc, gamma = gae_case()
-    as_t = lambda x: torch.tensor(x, dtype=torch.float64)
+
+    def as_t(x):
+        return torch.tensor(x, dtype=torch.float64)
+
     for lam in (0.0, 0.5, 0.95, 1.0):
         ours = trpo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, lam)
-        np.testing.assert_allclose(ours.numpy(), reference_gae(r, v, vn, term, trunc, gamma, lam), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            ours.numpy(), reference_gae(r, v, vn, term, trunc, gamma, lam), rtol=1e-12, atol=1e-12
+        )
     # the truncation at t = 7 bootstraps from V(s'_7); at lam = 0 that is the whole advantage there
     ours = trpo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, 0.0)
     assert ours[7, 0].item() == pytest.approx(r[7, 0] + gamma * vn[7, 0] - v[7, 0])
@@ -195,8 +235,11 @@ def test_rollouts_hold_only_real_transitions_and_truncations_bootstrap_from_the_
         rollouts.append(D)
 
     fields = ("obs", "u", "rewards", "next_obs", "terminations", "dones")
-    count_real_env_steps(steps, *(torch.cat([D[k].reshape(200, *D[k].shape[2:]) for D in rollouts]) for k in fields),
-                         env_action=actor.env_action)
+    count_real_env_steps(
+        steps,
+        *(torch.cat([D[k].reshape(200, *D[k].shape[2:]) for D in rollouts]) for k in fields),
+        env_action=actor.env_action,
+    )
     for D in rollouts:
         # V(s'_t) for every non-terminal step is the critic at the stored true next observation
         with torch.no_grad():
@@ -280,20 +323,50 @@ def test_a_rejected_step_leaves_the_policy_unchanged_and_is_logged(in_tmp):
     assert all(torch.equal(p, q) for p, q in zip(out.actor.parameters(), initial.parameters()))
 
 
-# ---------------------------------------------------------------- 4b. --config paper: CleanRL PR 435 with the launcher's values
-PAPER = dict(num_envs=1, num_steps=5120, minibatch_size=160, vf_epochs=10, learning_rate=3e-4, anneal_lr=True,
-             adam_eps=1e-5, max_grad_norm=0.5, cg_iters=10, line_search_shrink=0.5, policy_per_minibatch=True,
-             kl_early_stop=True, gamma=0.99, gae_lambda=0.95, target_kl=0.01, cg_damping=0.1, line_search_steps=10,
-             hidden_size=64, norm_obs=True, norm_reward=True, norm_adv=True)
+# ---------------------------------------------------------------- 4b. --config paper: CleanRL PR 435, launcher's values
+PAPER = dict(
+    num_envs=1,
+    num_steps=5120,
+    minibatch_size=160,
+    vf_epochs=10,
+    learning_rate=3e-4,
+    anneal_lr=True,
+    adam_eps=1e-5,
+    max_grad_norm=0.5,
+    cg_iters=10,
+    line_search_shrink=0.5,
+    policy_per_minibatch=True,
+    kl_early_stop=True,
+    gamma=0.99,
+    gae_lambda=0.95,
+    target_kl=0.01,
+    cg_damping=0.1,
+    line_search_steps=10,
+    hidden_size=64,
+    norm_obs=True,
+    norm_reward=True,
+    norm_adv=True,
+)
 PAPER_RUN = ["--config", "paper", "--eval-episodes", "1", "--no-progress-bar", "--no-cuda"]
 
 
 def test_paper_config_sets_the_pr_and_launcher_values_and_explicit_flags_override_it():
-    pick = lambda args: {k: getattr(args, k) for k in PAPER}
+    def pick(args):
+        return {k: getattr(args, k) for k in PAPER}
+
     assert pick(trpo.parse_args(["--config", "paper"])) == PAPER
     assert trpo.parse_args([]) == trpo.Args()  # the zoo defaults stay the defaults
     overrides = dict(num_steps=320, line_search_shrink=0.8, kl_early_stop=False, anneal_lr=False, num_envs=2)
-    flags = ["--num-steps", "320", "--line-search-shrink", "0.8", "--no-kl-early-stop", "--no-anneal-lr", "--num-envs", "2"]
+    flags = [
+        "--num-steps",
+        "320",
+        "--line-search-shrink",
+        "0.8",
+        "--no-kl-early-stop",
+        "--no-anneal-lr",
+        "--num-envs",
+        "2",
+    ]
     for argv in (["--config", "paper", *flags], [*flags, "--config", "paper"]):  # wherever --config stands
         assert pick(trpo.parse_args(argv)) == PAPER | overrides
     assert trpo.parse_args(["--config", "zoo", "--cg-iters", "10"]) == trpo.Args(cg_iters=10)
@@ -347,7 +420,8 @@ class Spies:
 
 
 def test_paper_config_collects_5120_steps_and_interleaves_10_epochs_of_32_value_and_policy_minibatches(
-        in_tmp, monkeypatch):
+    in_tmp, monkeypatch
+):
     spies = Spies(monkeypatch)
     out = trpo.main([*PAPER_RUN, "--total-timesteps", "5120", "--no-kl-early-stop"])  # every epoch runs
     ((update,),) = [spies.updates()]
@@ -371,7 +445,8 @@ def test_paper_config_collects_5120_steps_and_interleaves_10_epochs_of_32_value_
 
 
 def test_paper_config_anneals_the_value_learning_rate_and_stops_the_epochs_once_the_approx_kl_is_over(
-        in_tmp, monkeypatch):
+    in_tmp, monkeypatch
+):
     spies = Spies(monkeypatch)
     out = trpo.main([*PAPER_RUN, "--num-steps", "320", "--total-timesteps", "960"])  # 3 updates of 2 minibatches
     updates = spies.updates()
@@ -410,12 +485,25 @@ def test_paper_line_search_shrinks_or_rejects_a_full_step_that_breaks_the_kl_bou
     adv = (z.pow(2) - 1).sum(-1)
     adv = (adv - adv.mean()) / adv.std()
     d_full = math.sqrt(paper.target_kl / (1 + paper.cg_damping / 2))
-    kl_of = lambda d: (math.exp(2 * d) - 1) / 2 - d
+
+    def kl_of(d):
+        return (math.exp(2 * d) - 1) / 2 - d
+
     before = {name: p.detach().clone() for name, p in actor.named_parameters()}
 
     def paper_step(line_search_steps):
-        return trpo.trpo_step(actor, obs, u, logp, adv, paper.target_kl, paper.cg_damping, paper.cg_iters,
-                              line_search_steps, paper.line_search_shrink)
+        return trpo.trpo_step(
+            actor,
+            obs,
+            u,
+            logp,
+            adv,
+            paper.target_kl,
+            paper.cg_damping,
+            paper.cg_iters,
+            line_search_steps,
+            paper.line_search_shrink,
+        )
 
     info = paper_step(1)  # the full step only: rejected, the parameters restored bit for bit
     assert info["full_step_kl"] == pytest.approx(kl_of(d_full), rel=1e-6) and info["full_step_kl"] > 0.01
@@ -439,8 +527,22 @@ def test_trpo_step_refuses_advantages_that_would_broadcast_to_n_by_n():
 def test_learns_inverted_pendulum(in_tmp):
     """Seeded short run: the deterministic policy must balance for 900+ of 1000 steps (random policy: ~5 steps; with a
     sign-flipped surrogate the same run stays far below, checked by hand, see README)."""
-    out = trpo.main(["--env-id", "InvertedPendulum-v5", "--num-steps", "1024", "--total-timesteps", "16384",
-                     "--eval-every", "2048", "--eval-episodes", "5", "--no-progress-bar", "--no-cuda"])
+    out = trpo.main(
+        [
+            "--env-id",
+            "InvertedPendulum-v5",
+            "--num-steps",
+            "1024",
+            "--total-timesteps",
+            "16384",
+            "--eval-every",
+            "2048",
+            "--eval-episodes",
+            "5",
+            "--no-progress-bar",
+            "--no-cuda",
+        ]
+    )
     assert max(ret for _, ret in out.eval_history) >= 900
 
 
@@ -450,18 +552,24 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------- 7. bad input
-@pytest.mark.parametrize("flags, message", [
-    (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
-    (["--env-id", "CartPole-v1"], "Discrete action space"),
-    (["--num-steps", "2000"], "not divisible into minibatches"),
-    (["--target-kl", "0"], "--target-kl must be positive"),
-    (["--line-search-shrink", "1.5"], "--line-search-shrink must lie in (0, 1)"),
-    (["--num-steps", "0"], "--num-envs, --minibatch-size and --num-steps must be positive"),
-    (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
-    (["--kl-early-stop"], "--kl-early-stop needs --policy-per-minibatch"),
-    (["--config", "paper", "--minibatch-size", "1"], "--norm-adv with --policy-per-minibatch needs --minibatch-size 2"),
-    (["--config", "paper", "--max-grad-norm", "0"], "--max-grad-norm must be positive"),
-])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env-id", "NoSuchEnv-v0"], "cannot make --env-id"),
+        (["--env-id", "CartPole-v1"], "Discrete action space"),
+        (["--num-steps", "2000"], "not divisible into minibatches"),
+        (["--target-kl", "0"], "--target-kl must be positive"),
+        (["--line-search-shrink", "1.5"], "--line-search-shrink must lie in (0, 1)"),
+        (["--num-steps", "0"], "--num-envs, --minibatch-size and --num-steps must be positive"),
+        (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
+        (["--kl-early-stop"], "--kl-early-stop needs --policy-per-minibatch"),
+        (
+            ["--config", "paper", "--minibatch-size", "1"],
+            "--norm-adv with --policy-per-minibatch needs --minibatch-size 2",
+        ),
+        (["--config", "paper", "--max-grad-norm", "0"], "--max-grad-norm must be positive"),
+    ],
+)
 def test_bad_input_gives_one_clear_error_line(flags, message):
     assert_one_error_line("trpo_continuous.py", [*flags, "--total-timesteps", "10000"], message)
 
