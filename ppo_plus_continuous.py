@@ -5,7 +5,9 @@ import math
 import os
 import random
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
+from functools import partial
 from types import SimpleNamespace
 from typing import Optional
 
@@ -310,6 +312,18 @@ def soft_values(critics, actor, obs, alpha, num_samples: int, chunk: int = 500) 
     return torch.cat(values)
 
 
+def bootstrap_values(value_fn, obs, next_obs, terminations, dones):
+    """V(s_t) and V(s'_t) over a [T, N] rollout, s'_t the true next observation. Inside an episode s'_t is s_{t+1},
+    so V(s'_t) = V(s_{t+1}) is reused; it is evaluated apart only where the rollout is cut: on truncation (from the
+    true final observation, not the reset one) and after the last step. Terminations do not bootstrap at all."""
+    values = value_fn(obs)
+    cut = dones.bool() & ~terminations.bool()
+    cut[-1] = True
+    next_values = torch.cat([values[1:], torch.zeros_like(values[:1])])
+    next_values[cut] = value_fn(next_obs[cut])
+    return values, next_values
+
+
 def soft_gae(q_taken, alpha_logp, rewards, values, next_values, terminations, dones, gamma: float, lam: float):
     """Soft advantages over a rollout of [T, N] tensors (§4.3 and Algorithm 1 line 19), in the authors' two forms.
 
@@ -459,8 +473,29 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
     return gym.wrappers.RecordVideo(env, f"videos/{run_name}", episode_trigger=lambda k: k % args.eval_episodes == 0)
 
 
+def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> SimpleNamespace:
+    """The actor, the critics and the temperature of a run with these args, each with its Adam optimiser (Table 2)."""
+    act_dim = int(np.prod(action_space.shape))
+    actor = Actor(obs_dim, action_space, args.hidden_size, args.layer_norm, args.bounded_actions).to(device)
+    critics = Critics(obs_dim, act_dim, args.num_critics, args.hidden_size, args.layer_norm).to(device)
+    fused = dict(fused=True) if torch.device(device).type in ("cpu", "cuda") else {}
+    # the temperature alpha (§4.3-4.4) is one of three: tuned from 1.0 (the default), fixed (--alpha) or 0
+    # (--no-entropy, the only place that flag acts); log alpha = -inf is alpha = 0, so alpha = exp(log alpha) always
+    tuned = args.entropy and args.alpha is None
+    alpha = 1.0 if tuned else args.alpha if args.entropy else 0.0
+    log_alpha = torch.tensor(math.log(alpha) if alpha > 0 else -math.inf, device=device, requires_grad=tuned)
+    return SimpleNamespace(
+        actor=actor,
+        critics=critics,
+        log_alpha=log_alpha,
+        actor_optimizer=optim.Adam(actor.parameters(), lr=args.learning_rate, betas=(0.9, 0.999), **fused),
+        critic_optimizer=optim.Adam(critics.parameters(), lr=args.learning_rate, betas=(0.9, 0.999), **fused),
+        alpha_optimizer=optim.Adam([log_alpha], lr=args.learning_rate) if tuned else None,  # None: not tuned
+    )
+
+
 def load_checkpoint(path: str, device):
-    """Rebuilds the actor (and critics) from a --save-model file; returns them with the training args."""
+    """Rebuilds the actor and the critics from a --save-model file; returns the agent with the training args."""
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
         saved = Args(**ckpt["args"])
@@ -469,24 +504,31 @@ def load_checkpoint(path: str, device):
             f"error: cannot load --eval-checkpoint {path!r} as a ppo_plus_continuous.py --save-model file: {e!r}"
         )
     env = make_env(saved.env_id)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    actor = Actor(obs_dim, env.action_space, saved.hidden_size, saved.layer_norm, saved.bounded_actions).to(device)
-    critics = Critics(obs_dim, act_dim, saved.num_critics, saved.hidden_size, saved.layer_norm).to(device)
-    actor.load_state_dict(ckpt["actor"])
-    critics.load_state_dict(ckpt["critics"])
+    agent = build(saved, env.observation_space.shape[0], env.action_space, device)
     env.close()
-    return actor, critics, saved, ckpt
+    agent.actor.load_state_dict(ckpt["actor"])
+    agent.critics.load_state_dict(ckpt["critics"])
+    return agent, saved, ckpt
 
 
 # ---------------------------------------------------------------- training
+@contextmanager
+def timed(timings: dict, key: str):
+    """Adds the wall time of the block to timings[key] (logged as time/{key}_s)."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
+
+
 def main(argv=None):
     args = tyro.cli(Args, args=argv)
     check_args(args)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if args.eval_checkpoint:
-        actor, _, saved, _ = load_checkpoint(args.eval_checkpoint, device)
-        eval_env = make_env(saved.env_id)
-        returns = evaluate(actor, eval_env, args.eval_episodes, args.seed, device)
+        agent, saved, _ = load_checkpoint(args.eval_checkpoint, device)
+        returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed, device)
         print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
         return SimpleNamespace(eval_returns=returns)
     return train(args, device)
@@ -502,23 +544,9 @@ def train(args: Args, device):
     envs = make_vector_env(args.env_id, args.num_envs)
     eval_env = make_eval_env(args, run_name)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    actor = Actor(obs_dim, envs.single_action_space, args.hidden_size, args.layer_norm, args.bounded_actions).to(device)
-    critics = Critics(obs_dim, act_dim, args.num_critics, args.hidden_size, args.layer_norm).to(device)
-    fused = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    actor_optimizer = optim.Adam(actor.parameters(), lr=args.learning_rate, betas=(0.9, 0.999), **fused)
-    critic_optimizer = optim.Adam(critics.parameters(), lr=args.learning_rate, betas=(0.9, 0.999), **fused)
-
-    # temperature (§4.4: automatic tuning as SAC); --alpha fixes it, --no-entropy sets it to 0
-    autotune = args.entropy and args.alpha is None
-    log_alpha = torch.tensor(math.log(args.alpha) if args.alpha else 0.0, device=device, requires_grad=autotune)
-    alpha_optimizer = optim.Adam([log_alpha], lr=args.learning_rate) if autotune else None
+    agent = build(args, obs_dim, envs.single_action_space, device)
+    actor, critics, log_alpha = agent.actor, agent.critics, agent.log_alpha
     target_entropy = -args.target_entropy_scale * act_dim
-
-    alpha_is_zero = not args.entropy or args.alpha == 0
-
-    def current_alpha() -> torch.Tensor:
-        return torch.zeros((), device=device) if alpha_is_zero else log_alpha.detach().exp()
-
     buffer = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
 
     if args.track:
@@ -546,119 +574,104 @@ def train(args: Args, device):
     last_return = float("nan")
 
     for iteration in range(1, num_iterations + 1):
+        timings = {}
         # ---- rollout (Algorithm 1 lines 2-9): D is this rollout, B keeps the last buffer_size transitions
-        t_rollout = time.time()
-        D, next_obs, episodes = collect_rollout(envs, actor, next_obs, steps_per_env, device)
+        with timed(timings, "rollout"):
+            D, next_obs, episodes = collect_rollout(envs, actor, next_obs, steps_per_env, device)
+            flat = {k: v.reshape(args.num_steps, *v.shape[2:]) for k, v in D.items()}
+            if not args.off_policy_critic:
+                buffer.clear()
+            buffer.add(flat["obs"], flat["actions"], flat["rewards"], flat["next_obs"], flat["terminations"])
         for ep_return, ep_length, steps_in in episodes:
             writer.add_scalar("charts/episodic_return", ep_return, global_step + steps_in)
             writer.add_scalar("charts/episodic_length", ep_length, global_step + steps_in)
             last_return = ep_return
         global_step += args.num_steps
-        flat = {k: v.reshape(args.num_steps, *v.shape[2:]) for k, v in D.items()}
-        if not args.off_policy_critic:
-            buffer.clear()
-        buffer.add(flat["obs"], flat["actions"], flat["rewards"], flat["next_obs"], flat["terminations"])
-        # V(s'_t) is V(s_{t+1}) inside an episode; it is evaluated apart only where s'_t is not s_{t+1}
-        cut = D["dones"].bool() & ~D["terminations"].bool()
-        cut[-1] = True
-        t_rollout = time.time() - t_rollout
 
-        timings = dict(critic=0.0, advantage=0.0, actor=0.0)
-        critic_steps = 0
+        # Algorithm 1 counts its epochs N_e, as its env steps; ours are --update-epochs
         for epoch in range(args.update_epochs):
-            # ---- critic pass over B (Algorithm 1 lines 11-15), N_c = max(len(B) // minibatch, the floor)
-            t0 = time.time()
-            alpha = current_alpha()
+            # ---- critic pass over B (Algorithm 1 lines 11-15). N_c is not the paper's: len(B) // minibatch
+            # minibatches, and at least --min-critic-minibatches drawn with replacement while B is small (authors)
+            alpha = log_alpha.detach().exp()  # the temperature in effect: tuned, fixed, or 0 (--no-entropy)
             minibatches = critic_minibatches(len(buffer), args.minibatch_size, args.min_critic_minibatches, device)
-            for idx in minibatches:
-                obs_b, act_b, rew_b, next_obs_b, term_b = buffer.get(idx)
-                targets = critic_targets(critics, actor, next_obs_b, rew_b, term_b, args.gamma, alpha, args.min_target)
-                q_values = critics(obs_b, act_b)
-                qf_loss = F.mse_loss(q_values, targets, reduction="none").mean(1).sum()
-                critic_optimizer.zero_grad(set_to_none=True)
-                qf_loss.backward()
-                critic_optimizer.step()
-                critic_steps += 1
-            timings["critic"] += time.time() - t0
+            with timed(timings, "critic"):
+                for idx in minibatches:
+                    obs_b, act_b, rew_b, next_obs_b, term_b = buffer.get(idx)
+                    targets = critic_targets(
+                        critics, actor, next_obs_b, rew_b, term_b, args.gamma, alpha, args.min_target
+                    )
+                    q_values = critics(obs_b, act_b)
+                    qf_loss = F.mse_loss(q_values, targets, reduction="none").mean(1).sum()
+                    agent.critic_optimizer.zero_grad(set_to_none=True)
+                    qf_loss.backward()
+                    agent.critic_optimizer.step()
 
-            # ---- soft advantages on D with the updated critics (eq. 5, soft GAE); the soft reward's
-            # alpha log pi(a_t|s_t) is the behaviour policy's, stored at collection (as the authors do): the
-            # surrogate (eq. 3) estimates the advantage of the policy that collected D
-            t0 = time.time()
-            with torch.no_grad():
-                values = soft_values(critics, actor, D["obs"], alpha, args.num_action_samples)
-                next_values = torch.cat([values[1:], torch.zeros_like(values[:1])])
-                next_values[cut] = soft_values(critics, actor, D["next_obs"][cut], alpha, args.num_action_samples)
+            # ---- soft advantages on D (Algorithm 1 lines 17-19, eq. 5 and soft GAE) with the updated critics.
+            # Departure: once per epoch, with the actor as the epoch starts, not inside the actor loop (as the
+            # authors' code). The soft reward's alpha log pi(a_t|s_t) is the behaviour policy's, stored at collection
+            # (as the authors do): the surrogate (eq. 3) estimates the advantage of the policy that collected D
+            with timed(timings, "advantage"), torch.no_grad():
+                soft_v = partial(soft_values, critics, actor, alpha=alpha, num_samples=args.num_action_samples)
+                values, next_values = bootstrap_values(soft_v, D["obs"], D["next_obs"], D["terminations"], D["dones"])
                 alpha_logp = alpha * D["logp"]
                 q_taken = critics(D["obs"], D["actions"]).mean(0)
-                advantages = soft_gae(
-                    q_taken,
-                    alpha_logp,
-                    D["rewards"],
-                    values,
-                    next_values,
-                    D["terminations"],
-                    D["dones"],
-                    args.gamma,
-                    args.gae_lambda,
-                ).reshape(-1)
-            timings["advantage"] += time.time() - t0
+                gae_inputs = (q_taken, alpha_logp, D["rewards"], values, next_values, D["terminations"], D["dones"])
+                advantages = soft_gae(*gae_inputs, args.gamma, args.gae_lambda).reshape(-1)
 
-            # ---- actor pass over D (Algorithm 1 lines 16-21), one temperature step per minibatch
-            t0 = time.time()
-            perm = torch.randperm(args.num_steps, device=device)
-            for start in range(0, args.num_steps, args.minibatch_size):
-                idx = perm[start : start + args.minibatch_size]
-                mean, log_std = actor(flat["obs"][idx])
-                newlogp = actor.log_prob(mean, log_std, flat["u"][idx])
-                pg_loss, approx_kl, clipfrac = ppo_policy_loss(
-                    newlogp, flat["logp"][idx], advantages[idx], args.clip_coef
-                )
-                actor_optimizer.zero_grad(set_to_none=True)
-                pg_loss.backward()
-                nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
-                actor_optimizer.step()
-                with torch.no_grad():
-                    u_fresh = mean + log_std.exp() * torch.randn_like(mean)
-                    entropy = -actor.log_prob(mean, log_std, u_fresh).mean()
-                if autotune:
-                    alpha_loss = log_alpha * (entropy - target_entropy)
-                    alpha_optimizer.zero_grad(set_to_none=True)
-                    alpha_loss.backward()
-                    alpha_optimizer.step()
+            # ---- actor pass over D (Algorithm 1 lines 16-21): one shuffled pass of minibatches, not draws from U(D).
+            # Departure: no gamma_t weight in the objective of line 20 (as PPO implementations generally). After each
+            # actor step, one temperature step of SAC's loss (§4.4) on a fresh sample's entropy, not in Algorithm 1
+            with timed(timings, "actor"):
+                perm = torch.randperm(args.num_steps, device=device)
+                for start in range(0, args.num_steps, args.minibatch_size):
+                    idx = perm[start : start + args.minibatch_size]
+                    mean, log_std = actor(flat["obs"][idx])
+                    newlogp = actor.log_prob(mean, log_std, flat["u"][idx])
+                    pg_loss, approx_kl, clipfrac = ppo_policy_loss(
+                        newlogp, flat["logp"][idx], advantages[idx], args.clip_coef
+                    )
+                    agent.actor_optimizer.zero_grad(set_to_none=True)
+                    pg_loss.backward()
+                    nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+                    agent.actor_optimizer.step()
                     with torch.no_grad():
-                        log_alpha.clamp_(min=math.log(args.alpha_min))
-            timings["actor"] += time.time() - t0
+                        u_fresh = mean + log_std.exp() * torch.randn_like(mean)
+                        entropy = -actor.log_prob(mean, log_std, u_fresh).mean()
+                    if agent.alpha_optimizer is not None:
+                        alpha_loss = log_alpha * (entropy - target_entropy)
+                        agent.alpha_optimizer.zero_grad(set_to_none=True)
+                        alpha_loss.backward()
+                        agent.alpha_optimizer.step()
+                        with torch.no_grad():
+                            log_alpha.clamp_(min=math.log(args.alpha_min))
 
         # ---- how well the critics fit D after the last critic pass: Q-bar(s_t, a_t) against the soft return
         # G_t = r_t - alpha log pi_t + gamma (1 - term_t) G_{t+1}, bootstrapped from V at cuts (soft GAE at lam = 1)
         with torch.no_grad():
-            soft_return = values + soft_gae(
-                q_taken, alpha_logp, D["rewards"], values, next_values, D["terminations"], D["dones"], args.gamma, 1.0
-            )
+            soft_return = values + soft_gae(*gae_inputs, args.gamma, 1.0)
 
         # ---- logging (CleanRL keys), once per update so the hot loops never call .item()
-        writer.add_scalar("losses/explained_variance", explained_variance(q_taken, soft_return), global_step)
-        writer.add_scalar("charts/critic_minibatches", len(minibatches), global_step)
-        writer.add_scalar("charts/learning_rate", args.learning_rate, global_step)
-        writer.add_scalar("charts/buffer_size", len(buffer), global_step)
-        writer.add_scalar("losses/qf_loss", qf_loss.item() / args.num_critics, global_step)
-        writer.add_scalar("losses/qf_values", q_values.mean().item(), global_step)
-        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
-        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
-        writer.add_scalar("losses/clipfrac", clipfrac.item(), global_step)
-        writer.add_scalar("losses/entropy", entropy.item(), global_step)
-        writer.add_scalar("losses/alpha", current_alpha().item(), global_step)
-        writer.add_scalar("losses/advantage_mean", advantages.mean().item(), global_step)
-        writer.add_scalar("losses/advantage_std", advantages.std().item(), global_step)
-        if autotune:
-            writer.add_scalar("losses/alpha_loss", alpha_loss.item(), global_step)
-        writer.add_scalar("time/rollout_s", t_rollout, global_step)
-        for phase, seconds in timings.items():
-            writer.add_scalar(f"time/{phase}_s", seconds, global_step)
-        writer.add_scalar("time/critic_step_ms", 1000 * timings["critic"] / max(critic_steps, 1), global_step)
-        sps = int(global_step / (time.time() - start_time))
-        writer.add_scalar("charts/SPS", sps, global_step)
+        scalars = {
+            "losses/explained_variance": explained_variance(q_taken, soft_return),
+            "charts/critic_minibatches": len(minibatches),
+            "charts/learning_rate": args.learning_rate,
+            "charts/buffer_size": len(buffer),
+            "losses/qf_loss": qf_loss.item() / args.num_critics,
+            "losses/qf_values": q_values.mean().item(),
+            "losses/policy_loss": pg_loss.item(),
+            "losses/approx_kl": approx_kl.item(),
+            "losses/clipfrac": clipfrac.item(),
+            "losses/entropy": entropy.item(),
+            "losses/alpha": log_alpha.exp().item(),
+            "losses/advantage_mean": advantages.mean().item(),
+            "losses/advantage_std": advantages.std().item(),
+            **({"losses/alpha_loss": alpha_loss.item()} if agent.alpha_optimizer is not None else {}),
+            **{f"time/{phase}_s": seconds for phase, seconds in timings.items()},
+            "time/critic_step_ms": 1000 * timings["critic"] / (args.update_epochs * len(minibatches)),
+            "charts/SPS": int(global_step / (time.time() - start_time)),
+        }
+        for tag, value in scalars.items():
+            writer.add_scalar(tag, value, global_step)
 
         # ---- deterministic evaluation on a separate env
         if global_step >= next_eval or iteration == num_iterations:
@@ -675,9 +688,8 @@ def train(args: Args, device):
             while next_eval <= global_step:
                 next_eval += args.eval_every
         bar.update(args.num_steps)
-        bar.set_postfix(
-            SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}"
-        )
+        last_eval = np.mean(eval_returns) if eval_returns else float("nan")
+        bar.set_postfix(SPS=scalars["charts/SPS"], ret=f"{last_return:.1f}", eval=f"{last_eval:.1f}")
     bar.close()
 
     if args.save_model:
@@ -687,7 +699,7 @@ def train(args: Args, device):
                 "args": asdict(args),
                 "actor": actor.state_dict(),
                 "critics": critics.state_dict(),
-                "log_alpha": log_alpha.detach(),
+                "log_alpha": log_alpha.detach(),  # -inf with --no-entropy: alpha = exp(log alpha) = 0
                 "global_step": global_step,
                 "eval_return": float(np.mean(eval_returns)),
             },

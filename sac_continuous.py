@@ -6,6 +6,7 @@ import math
 import os
 import random
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from types import SimpleNamespace
 from typing import Optional
@@ -309,8 +310,8 @@ class ReplayBuffer:
         return tuple(store[idx] for store in self.fields())
 
 
-def make_learner(obs_dim: int, action_space: gym.spaces.Box, args: Args, device) -> SimpleNamespace:
-    """Actor, twin critics and their Polyak targets, the optimizers (fused Adam) and the temperature."""
+def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> SimpleNamespace:
+    """The actor, the twin critics and their Polyak targets, the temperature, and their optimisers (fused Adam)."""
     act_dim, device = int(np.prod(action_space.shape)), torch.device(device)
     actor = Actor(obs_dim, action_space, args.hidden_size).to(device)
     qf = TwinQ(obs_dim, act_dim, args.hidden_size).to(device)
@@ -318,8 +319,9 @@ def make_learner(obs_dim: int, action_space: gym.spaces.Box, args: Args, device)
     qf_target.load_state_dict(qf.state_dict())
     qf_target.requires_grad_(False)
     fused = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    # log alpha starts at 0 (alpha = 1) and is tuned with the critics' learning rate, as CleanRL
-    log_alpha = torch.zeros(1, device=device, requires_grad=args.autotune)
+    # the temperature: tuned from log alpha = 0 (alpha = 1) with the critics' learning rate, as CleanRL, or fixed
+    # by --no-autotune --alpha A, which has no log alpha
+    log_alpha = torch.zeros(1, device=device, requires_grad=True) if args.autotune else None
     return SimpleNamespace(
         actor=actor,
         qf=qf,
@@ -334,53 +336,56 @@ def make_learner(obs_dim: int, action_space: gym.spaces.Box, args: Args, device)
     )
 
 
-def update(learner: SimpleNamespace, batch, update_policy: bool, update_target: bool, args: Args) -> dict:
+def update(agent: SimpleNamespace, batch, update_policy: bool, update_target: bool, args: Args) -> dict:
     """One SAC gradient step as CleanRL orders it: critics on J_Q; if update_policy, policy_frequency steps of
     actor (J_pi) and temperature (J(alpha)) on the same batch; then the Polyak step. Returns tensors for logging."""
-    L = learner
     obs, actions, rewards, next_obs, terminations = batch
     # ---- J_Q = sum_k mean (Q_k(s, a) - y)^2
-    next_q_value = soft_q_targets(L.qf_target, L.actor, next_obs, rewards, terminations, args.gamma, L.alpha)
-    qf_a_values = L.qf(obs, actions)
+    next_q_value = soft_q_targets(
+        agent.qf_target, agent.actor, next_obs, rewards, terminations, args.gamma, agent.alpha
+    )
+    qf_a_values = agent.qf(obs, actions)
     qf_losses = (qf_a_values - next_q_value).pow(2).mean(1)
     qf_loss = qf_losses.sum()
-    L.q_optimizer.zero_grad(set_to_none=True)
+    agent.q_optimizer.zero_grad(set_to_none=True)
     qf_loss.backward()
-    L.q_optimizer.step()
+    agent.q_optimizer.step()
     out = dict(qf_a_values=qf_a_values.detach(), qf_losses=qf_losses.detach())
 
     if update_policy:  # TD3-style delay, compensated by policy_frequency actor steps (CleanRL)
-        L.qf.requires_grad_(False)  # the actor's loss needs dQ/da only; the critics' grads would be discarded anyway
-        mean, log_std = L.actor(obs)
+        agent.qf.requires_grad_(
+            False
+        )  # the actor's loss needs dQ/da only; the critics' grads would be discarded anyway
+        mean, log_std = agent.actor(obs)
         for k in range(args.policy_frequency):
             # ---- J_pi = mean alpha log pi(a~|s) - min_k Q_k(s, a~), a~ reparameterised
-            pi, log_pi = L.actor.sample_from(mean, log_std)
-            actor_loss = (L.alpha * log_pi - L.qf(obs, pi).min(0).values).mean()
-            L.actor_optimizer.zero_grad(set_to_none=True)
+            pi, log_pi = agent.actor.sample_from(mean, log_std)
+            actor_loss = (agent.alpha * log_pi - agent.qf(obs, pi).min(0).values).mean()
+            agent.actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
-            L.actor_optimizer.step()
+            agent.actor_optimizer.step()
             out["actor_loss"] = actor_loss.detach()
             last = k == args.policy_frequency - 1
-            if last and not L.autotune:
+            if last and not agent.autotune:
                 break
             # the updated actor's pi(.|s), shared by J(alpha) now and J_pi next: one forward pass, not two,
             # and the noise is drawn in CleanRL's order, so the values are CleanRL's
             with torch.set_grad_enabled(not last):
-                mean, log_std = L.actor(obs)
-            if L.autotune:
+                mean, log_std = agent.actor(obs)
+            if agent.autotune:
                 # ---- J(alpha) = mean -alpha (log pi(a|s) + target_entropy), a from the updated actor
                 with torch.no_grad():
-                    _, log_pi = L.actor.sample_from(mean, log_std)
-                alpha_loss = (-L.log_alpha.exp() * (log_pi + L.target_entropy)).mean()
-                L.a_optimizer.zero_grad(set_to_none=True)
+                    _, log_pi = agent.actor.sample_from(mean, log_std)
+                alpha_loss = (-agent.log_alpha.exp() * (log_pi + agent.target_entropy)).mean()
+                agent.a_optimizer.zero_grad(set_to_none=True)
                 alpha_loss.backward()
-                L.a_optimizer.step()
-                L.alpha = L.log_alpha.detach().exp()
+                agent.a_optimizer.step()
+                agent.alpha = agent.log_alpha.detach().exp()
                 out["alpha_loss"] = alpha_loss.detach()
-        L.qf.requires_grad_(True)
+        agent.qf.requires_grad_(True)
 
     if update_target:
-        polyak_update(L.qf, L.qf_target, args.tau)
+        polyak_update(agent.qf, agent.qf_target, args.tau)
     return out
 
 
@@ -428,7 +433,7 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
 
 
 def load_checkpoint(path: str, device):
-    """Rebuilds the learner from a --save-model file; returns it with the training args."""
+    """Rebuilds the agent from a --save-model file; returns it with the training args."""
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
         saved = Args(**ckpt["args"])
@@ -437,30 +442,28 @@ def load_checkpoint(path: str, device):
             f"error: cannot load --eval-checkpoint {path!r} as a sac_continuous.py --save-model file: {e!r}"
         )
     env = make_env(saved.env_id)
-    learner = make_learner(env.observation_space.shape[0], env.action_space, saved, device)
+    agent = build(saved, env.observation_space.shape[0], env.action_space, device)
+    env.close()
     for name in ("actor", "qf", "qf_target"):
-        getattr(learner, name).load_state_dict(ckpt[name])
+        getattr(agent, name).load_state_dict(ckpt[name])
     if saved.autotune:  # a fixed --alpha is rebuilt from the saved args
         with torch.no_grad():
-            learner.log_alpha.copy_(ckpt["log_alpha"])
-        learner.alpha = learner.log_alpha.detach().exp()
-    env.close()
-    return learner, saved
-
-
-def log_losses(writer, out: dict, alpha: torch.Tensor, step: int) -> None:
-    """CleanRL's loss keys; the only place the update's tensors are read back (.item())."""
-    for k in range(2):
-        writer.add_scalar(f"losses/qf{k + 1}_values", out["qf_a_values"][k].mean().item(), step)
-        writer.add_scalar(f"losses/qf{k + 1}_loss", out["qf_losses"][k].item(), step)
-    writer.add_scalar("losses/qf_loss", out["qf_losses"].sum().item() / 2.0, step)
-    writer.add_scalar("losses/alpha", alpha.item(), step)
-    for key in ("actor_loss", "alpha_loss"):
-        if key in out:
-            writer.add_scalar(f"losses/{key}", out[key].item(), step)
+            agent.log_alpha.copy_(ckpt["log_alpha"])
+        agent.alpha = agent.log_alpha.detach().exp()
+    return agent, saved
 
 
 # ---------------------------------------------------------------- training
+@contextmanager
+def timed(timings: dict, key: str):
+    """Adds the wall time of the block to timings[key] (logged as time/{key}_s)."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
+
+
 def main(argv=None):
     args = tyro.cli(Args, args=argv)
     check_args(args)
@@ -468,9 +471,8 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if args.eval_checkpoint:
-        learner, saved = load_checkpoint(args.eval_checkpoint, device)
-        eval_env = make_env(saved.env_id)
-        returns = evaluate(learner.actor, eval_env, args.eval_episodes, args.seed, device)
+        agent, saved = load_checkpoint(args.eval_checkpoint, device)
+        returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed, device)
         print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
         return SimpleNamespace(eval_returns=returns)
     return train(args, device)
@@ -487,8 +489,8 @@ def train(args: Args, device):
     envs.action_space.seed(args.seed)
     eval_env = make_eval_env(args, run_name)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    learner = make_learner(obs_dim, envs.single_action_space, args, device)
-    actor = learner.actor
+    agent = build(args, obs_dim, envs.single_action_space, device)
+    actor = agent.actor
     buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
 
     if args.track:
@@ -508,20 +510,22 @@ def train(args: Args, device):
     )
 
     num_iterations = -(-args.total_timesteps // args.num_envs)
+    total_steps = num_iterations * args.num_envs
     next_eval, eval_returns, eval_history = args.eval_every, [], []
     obs, _ = envs.reset(seed=args.seed)
     start_time = time.time()
     learn_start = None  # (time, step) of the first update: SPS after the random warm-up
-    bar = tqdm(total=num_iterations * args.num_envs, disable=not args.progress_bar, unit="step")
-    last_return, out = float("nan"), {}
+    bar = tqdm(total=total_steps, disable=not args.progress_bar, unit="step")
+    last_return, out, timings = float("nan"), {}, {}
 
     for iteration in range(num_iterations):
         global_step = iteration * args.num_envs  # env steps before this one (CleanRL's global_step)
-        if global_step < args.learning_starts:
-            actions = envs.action_space.sample()
-        else:
-            actions = actor.act(obs)
-        obs, episodes = env_step(envs, buffer, obs, actions)
+        with timed(timings, "env"):
+            if global_step < args.learning_starts:
+                actions = envs.action_space.sample()
+            else:
+                actions = actor.act(obs)
+            obs, episodes = env_step(envs, buffer, obs, actions)
         for ep_return, ep_length in episodes:
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", ep_length, global_step)
@@ -531,30 +535,44 @@ def train(args: Args, device):
             if learn_start is None:
                 learn_start = (time.time(), global_step)
             # the actor's and the temperature's last losses stay in `out` between their delayed updates
-            out |= update(
-                learner,
-                buffer.sample(args.batch_size),
-                iteration % args.policy_frequency == 0,
-                iteration % args.target_network_frequency == 0,
-                args,
-            )
-
-        done_steps = global_step + args.num_envs
-        if iteration % args.log_every == 0 and "qf_losses" in out:
-            log_losses(writer, out, learner.alpha, global_step)
-        if iteration % args.log_every == 0 or done_steps >= num_iterations * args.num_envs:
-            sps = int(done_steps / (time.time() - start_time))
-            writer.add_scalar("charts/SPS", sps, global_step)
-            if learn_start is not None and global_step > learn_start[1]:
-                writer.add_scalar(
-                    "charts/SPS_after_warmup",
-                    int((global_step - learn_start[1]) / (time.time() - learn_start[0])),
-                    global_step,
+            with timed(timings, "update"):
+                out |= update(
+                    agent,
+                    buffer.sample(args.batch_size),
+                    iteration % args.policy_frequency == 0,
+                    iteration % args.target_network_frequency == 0,
+                    args,
                 )
+
+        # ---- logging (CleanRL keys) every --log-every steps, the only place the update's tensors are read back;
+        # SPS also at the last step. time/*: the seconds spent since the last log
+        done_steps = global_step + args.num_envs
+        if iteration % args.log_every == 0 or done_steps >= total_steps:
+            scalars = {
+                **{f"time/{phase}_s": seconds for phase, seconds in timings.items()},
+                "charts/SPS": int(done_steps / (time.time() - start_time)),
+            }
+            if learn_start is not None and global_step > learn_start[1]:
+                scalars["charts/SPS_after_warmup"] = int(
+                    (global_step - learn_start[1]) / (time.time() - learn_start[0])
+                )
+            if iteration % args.log_every == 0 and "qf_losses" in out:
+                q_values, q_losses = out["qf_a_values"], out["qf_losses"]
+                scalars |= {
+                    "losses/qf1_values": q_values[0].mean().item(),
+                    "losses/qf2_values": q_values[1].mean().item(),
+                    "losses/qf1_loss": q_losses[0].item(),
+                    "losses/qf2_loss": q_losses[1].item(),
+                    "losses/qf_loss": q_losses.sum().item() / 2.0,
+                    "losses/alpha": agent.alpha.item(),
+                    **{f"losses/{key}": out[key].item() for key in ("actor_loss", "alpha_loss") if key in out},
+                }
+            for tag, value in scalars.items():
+                writer.add_scalar(tag, value, global_step)
+            timings = {}
             bar.update(done_steps - bar.n)
-            bar.set_postfix(
-                SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}"
-            )
+            last_eval = np.mean(eval_returns) if eval_returns else float("nan")
+            bar.set_postfix(SPS=scalars["charts/SPS"], ret=f"{last_return:.1f}", eval=f"{last_eval:.1f}")
 
         # ---- deterministic evaluation on a separate env (the PPO+ protocol)
         if done_steps >= next_eval or iteration == num_iterations - 1:
@@ -578,10 +596,10 @@ def train(args: Args, device):
             {
                 "args": asdict(args),
                 "actor": actor.state_dict(),
-                "qf": learner.qf.state_dict(),
-                "qf_target": learner.qf_target.state_dict(),
-                "log_alpha": learner.log_alpha.detach(),
-                "global_step": num_iterations * args.num_envs,
+                "qf": agent.qf.state_dict(),
+                "qf_target": agent.qf_target.state_dict(),
+                **({"log_alpha": agent.log_alpha.detach()} if args.autotune else {}),  # fixed: alpha is in args
+                "global_step": total_steps,
                 "eval_return": float(np.mean(eval_returns)),
             },
             model_path,
@@ -594,7 +612,7 @@ def train(args: Args, device):
         wandb.finish()
     return SimpleNamespace(
         run_dir=f"runs/{run_name}",
-        learner=learner,
+        agent=agent,
         actor=actor,
         buffer=buffer,
         eval_returns=eval_returns,

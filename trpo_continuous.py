@@ -8,6 +8,7 @@ import math
 import os
 import random
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from types import SimpleNamespace
 from typing import Callable, Literal, Optional
@@ -229,6 +230,7 @@ def make_vector_env(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
     )
 
 
+# ---------------------------------------------------------------- normalisers (part of the saved model)
 class RunningMeanStd:
     """Running mean and variance of batches along axis 0 (Chan et al.'s parallel update, as sb3's RunningMeanStd)."""
 
@@ -480,15 +482,15 @@ def trpo_step(
     return info | dict(steps=line_search_steps)
 
 
-def bootstrap_values(critic: Critic, obs, next_obs, terminations, dones):
+def bootstrap_values(value_fn, obs, next_obs, terminations, dones):
     """V(s_t) and V(s'_t) over a [T, N] rollout, s'_t the true next observation. Inside an episode s'_t is s_{t+1},
     so V(s'_t) = V(s_{t+1}) is reused; it is evaluated apart only where the rollout is cut: on truncation (from the
     true final observation, not the reset one) and after the last step. Terminations do not bootstrap at all."""
-    values = critic(obs)
+    values = value_fn(obs)
     cut = dones.bool() & ~terminations.bool()
     cut[-1] = True
     next_values = torch.cat([values[1:], torch.zeros_like(values[:1])])
-    next_values[cut] = critic(next_obs[cut])
+    next_values[cut] = value_fn(next_obs[cut])
     return values, next_values
 
 
@@ -608,14 +610,19 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
     return gym.wrappers.RecordVideo(env, f"videos/{run_name}", episode_trigger=lambda k: k % args.eval_episodes == 0)
 
 
-def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device):
-    """Actor, critic and normaliser of a run with these args."""
+def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> SimpleNamespace:
+    """The actor (its steps are trust-region steps, no optimiser), the critic with its Adam and the normaliser."""
     actor = Actor(obs_dim, action_space, args.hidden_size, args.log_std_init).to(device)
     critic = Critic(obs_dim, args.hidden_size).to(device)
-    normalizer = Normalizer(
-        obs_dim, args.num_envs, args.gamma, args.norm_obs, args.norm_reward, args.clip_obs, args.clip_reward
+    fused = dict(fused=True) if torch.device(device).type in ("cpu", "cuda") else {}
+    return SimpleNamespace(
+        actor=actor,
+        critic=critic,
+        critic_optimizer=optim.Adam(critic.parameters(), lr=args.learning_rate, eps=args.adam_eps, **fused),
+        normalizer=Normalizer(
+            obs_dim, args.num_envs, args.gamma, args.norm_obs, args.norm_reward, args.clip_obs, args.clip_reward
+        ),
     )
-    return actor, critic, normalizer
 
 
 def load_checkpoint(path: str, device):
@@ -628,25 +635,35 @@ def load_checkpoint(path: str, device):
             f"error: cannot load --eval-checkpoint {path!r} as a trpo_continuous.py --save-model file: {e!r}"
         )
     env = make_env(saved.env_id)
-    actor, critic, normalizer = build(saved, env.observation_space.shape[0], env.action_space, device)
+    agent = build(saved, env.observation_space.shape[0], env.action_space, device)
     env.close()
-    actor.load_state_dict(ckpt["actor"])
-    critic.load_state_dict(ckpt["critic"])
-    normalizer.load_state_dict(ckpt["normalizer"])
-    return actor, critic, normalizer, saved, ckpt
+    agent.actor.load_state_dict(ckpt["actor"])
+    agent.critic.load_state_dict(ckpt["critic"])
+    agent.normalizer.load_state_dict(ckpt["normalizer"])
+    return agent, saved, ckpt
 
 
 # ---------------------------------------------------------------- training
+@contextmanager
+def timed(timings: dict, key: str):
+    """Adds the wall time of the block to timings[key] (logged as time/{key}_s)."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
+
+
 def main(argv=None):
     args = parse_args(argv)
     check_args(args)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if args.eval_checkpoint:
-        actor, _, normalizer, saved, _ = load_checkpoint(args.eval_checkpoint, device)
-        eval_env = make_env(saved.env_id)
-        returns = evaluate(actor, normalizer, eval_env, args.eval_episodes, args.seed, device)
+        agent, saved, _ = load_checkpoint(args.eval_checkpoint, device)
+        env = make_env(saved.env_id)
+        returns = evaluate(agent.actor, agent.normalizer, env, args.eval_episodes, args.seed, device)
         print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
-        return SimpleNamespace(eval_returns=returns, normalizer=normalizer)
+        return SimpleNamespace(eval_returns=returns, normalizer=agent.normalizer)
     return train(args, device)
 
 
@@ -659,10 +676,8 @@ def train(args: Args, device):
 
     envs = make_vector_env(args.env_id, args.num_envs)
     eval_env = make_eval_env(args, run_name)
-    obs_dim = envs.single_observation_space.shape[0]
-    actor, critic, normalizer = build(args, obs_dim, envs.single_action_space, device)
-    fused = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    critic_optimizer = optim.Adam(critic.parameters(), lr=args.learning_rate, eps=args.adam_eps, **fused)
+    agent = build(args, envs.single_observation_space.shape[0], envs.single_action_space, device)
+    actor, critic, critic_optimizer, normalizer = agent.actor, agent.critic, agent.critic_optimizer, agent.normalizer
 
     if args.track:
         import wandb
@@ -690,22 +705,21 @@ def train(args: Args, device):
     last_return = float("nan")
 
     for iteration in range(1, num_iterations + 1):
+        timings = {}
         if args.anneal_lr:  # linearly to 0 over the run (PR L263-266)
             critic_optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
 
         # ---- rollout with the current policy
-        t_rollout = time.time()
-        D, next_obs, episodes = collect_rollout(envs, actor, normalizer, next_obs, steps_per_env, device)
+        with timed(timings, "rollout"):
+            D, next_obs, episodes = collect_rollout(envs, actor, normalizer, next_obs, steps_per_env, device)
         for ep_return, ep_length, steps_in in episodes:
             writer.add_scalar("charts/episodic_return", ep_return, global_step + steps_in)
             writer.add_scalar("charts/episodic_length", ep_length, global_step + steps_in)
             last_return = ep_return
         global_step += args.num_steps
-        t_rollout = time.time() - t_rollout
 
         # ---- advantages from the value network that collected the rollout (as sb3: policy step first, then critic)
-        t0 = time.time()
-        with torch.no_grad():
+        with timed(timings, "policy"), torch.no_grad():
             values, next_values = bootstrap_values(critic, D["obs"], D["next_obs"], D["terminations"], D["dones"])
             advantages = gae(
                 D["rewards"], values, next_values, D["terminations"], D["dones"], args.gamma, args.gae_lambda
@@ -725,49 +739,47 @@ def train(args: Args, device):
 
         # ---- the policy step on the whole rollout, then the value network on the GAE returns (sb3); or, with
         # --policy-per-minibatch, a policy step after each of the value network's minibatch steps (the PR)
-        if not args.policy_per_minibatch:
-            policy_step()
-        t_policy = time.time() - t0
-        t0 = time.time()
-        value_loss, value_steps = train_value(
-            critic,
-            critic_optimizer,
-            flat["obs"],
-            returns,
-            args.vf_epochs,
-            args.minibatch_size,
-            args.max_grad_norm,
-            policy_step if args.policy_per_minibatch else None,
-        )
-        t_value = time.time() - t0  # with --policy-per-minibatch: the policy steps included
+        with timed(timings, "policy"):
+            if not args.policy_per_minibatch:
+                policy_step()
+        with timed(timings, "value"):  # with --policy-per-minibatch: the policy steps included
+            value_loss, value_steps = train_value(
+                critic,
+                critic_optimizer,
+                flat["obs"],
+                returns,
+                args.vf_epochs,
+                args.minibatch_size,
+                args.max_grad_norm,
+                policy_step if args.policy_per_minibatch else None,
+            )
         info = {k: float(np.mean([i[k] for i in infos])) for k in infos[0]}  # the mean over this update's steps
         rejected += sum(not i["accepted"] for i in infos)
 
         # ---- logging (CleanRL keys), once per update
-        writer.add_scalar("charts/learning_rate", critic_optimizer.param_groups[0]["lr"], global_step)
-        writer.add_scalar("losses/policy_steps", len(infos), global_step)
-        writer.add_scalar("losses/value_steps", value_steps, global_step)
-        writer.add_scalar("losses/approx_kl", info["approx_kl"], global_step)
-        writer.add_scalar("losses/kl", info["kl"], global_step)
-        writer.add_scalar("losses/surrogate_improvement", info["improvement"], global_step)
-        writer.add_scalar("losses/line_search_steps", info["steps"], global_step)
-        writer.add_scalar("losses/line_search_accepted", info["accepted"], global_step)
-        writer.add_scalar("losses/full_step_kl", info["full_step_kl"], global_step)
-        writer.add_scalar("losses/rejected_updates", rejected, global_step)
-        writer.add_scalar("losses/policy_objective", info["objective"], global_step)
-        writer.add_scalar("losses/value_loss", value_loss, global_step)
-        writer.add_scalar("losses/std", actor.log_std.exp().mean().item(), global_step)
-        writer.add_scalar(
-            "losses/explained_variance",
-            (1 - (returns - values.reshape(-1)).var() / returns.var().clamp_min(1e-8)).item(),
-            global_step,
-        )
-        writer.add_scalar("losses/advantage_std", advantages.std().item(), global_step)
-        writer.add_scalar("time/rollout_s", t_rollout, global_step)
-        writer.add_scalar("time/policy_s", t_policy, global_step)
-        writer.add_scalar("time/value_s", t_value, global_step)
-        sps = int(global_step / (time.time() - start_time))
-        writer.add_scalar("charts/SPS", sps, global_step)
+        scalars = {
+            "charts/learning_rate": critic_optimizer.param_groups[0]["lr"],
+            "losses/policy_steps": len(infos),
+            "losses/value_steps": value_steps,
+            "losses/approx_kl": info["approx_kl"],
+            "losses/kl": info["kl"],
+            "losses/surrogate_improvement": info["improvement"],
+            "losses/line_search_steps": info["steps"],
+            "losses/line_search_accepted": info["accepted"],
+            "losses/full_step_kl": info["full_step_kl"],
+            "losses/rejected_updates": rejected,
+            "losses/policy_objective": info["objective"],
+            "losses/value_loss": value_loss,
+            "losses/std": actor.log_std.exp().mean().item(),
+            "losses/explained_variance": (
+                1 - (returns - values.reshape(-1)).var() / returns.var().clamp_min(1e-8)
+            ).item(),
+            "losses/advantage_std": advantages.std().item(),
+            **{f"time/{phase}_s": seconds for phase, seconds in timings.items()},
+            "charts/SPS": int(global_step / (time.time() - start_time)),
+        }
+        for tag, value in scalars.items():
+            writer.add_scalar(tag, value, global_step)
 
         # ---- deterministic evaluation on a separate env, normaliser frozen
         if global_step >= next_eval or iteration == num_iterations:
@@ -784,9 +796,8 @@ def train(args: Args, device):
             while next_eval <= global_step:
                 next_eval += args.eval_every
         bar.update(args.num_steps)
-        bar.set_postfix(
-            SPS=sps, ret=f"{last_return:.1f}", eval=f"{np.mean(eval_returns) if eval_returns else float('nan'):.1f}"
-        )
+        last_eval = np.mean(eval_returns) if eval_returns else float("nan")
+        bar.set_postfix(SPS=scalars["charts/SPS"], ret=f"{last_return:.1f}", eval=f"{last_eval:.1f}")
     bar.close()
 
     if args.save_model:

@@ -3,7 +3,7 @@
 (a) plain: CleanRL's sac_continuous_action.py update as written there -- separate qf1/qf2/qf1_target/qf2_target
     nn.Sequential critics, default Adam, a per-parameter Polyak loop, torch.distributions.Normal, acting with
     autograd on, a NumPy replay buffer converted to tensors per batch;
-(b) fast: sac_continuous.make_learner / update / env_step (batched twin critic, fused Adam, _foreach_lerp_ Polyak,
+(b) fast: sac_continuous.build / update / env_step (batched twin critic, fused Adam, _foreach_lerp_ Polyak,
     inference-mode acting, preallocated torch buffer).
 Both run the same mathematics (the stable tanh log-prob in both; tests/test_sac_continuous.py checks that one
 update of each gives the same weights) with the same seed and hyperparameters, interleaved A B B A ... in one
@@ -190,7 +190,7 @@ def run(variant: str, bench: BenchArgs, args: sac.Args, init: SimpleNamespace) -
     if variant == "plain":
         buffer = NumpyReplayBuffer(bench.warmup_steps + bench.steps, obs_dim, act_dim)
     else:
-        learner = sac.make_learner(obs_dim, envs.single_action_space, args, torch.device("cpu"))
+        learner = sac.build(args, obs_dim, envs.single_action_space, torch.device("cpu"))
         copy_plain_into(P, learner)
         buffer = sac.ReplayBuffer(bench.warmup_steps + bench.steps, obs_dim, act_dim, "cpu")
 

@@ -157,45 +157,44 @@ def test_running_mean_std_matches_gymnasium_and_the_plain_moments():
 
 
 def test_obs_normaliser_normalises_clips_and_is_the_identity_when_disabled():
-    norm = ppo.ObsNormalizer(2)
+    norm = ppo.Normalizer(2, 1, 0.99)
     data = np.array([[1.0, 100.0], [3.0, 300.0]], np.float32)
-    norm.update(data)
-    out = norm.normalize(np.array([[2.0, 1e6]], np.float32))
+    norm.observation(data, update=True)
+    out = norm.observation(np.array([[2.0, 1e6]], np.float32), update=False)
     assert out.dtype == np.float32 and out[0, 0] == pytest.approx(0.0, abs=1e-3) and out[0, 1] == 10.0
-    off = ppo.ObsNormalizer(2, enabled=False)
-    off.update(data)
-    assert off.count == pytest.approx(1e-4) and off.normalize(data) is data
+    off = ppo.Normalizer(2, 1, 0.99, norm_obs=False)
+    assert np.array_equal(off.observation(data, update=True), data) and off.obs_rms.count == pytest.approx(1e-4)
 
 
 def test_reward_normaliser_scales_by_the_std_of_the_discounted_return_restarted_at_episode_end():
     rewards = np.array([[1.0, 2.0], [3.0, -1.0], [2.0, 0.5], [50.0, 1.0]])
     dones = np.array([[False, False], [True, False], [False, True], [False, False]])
-    norm, gamma = ppo.RewardNormalizer(2, 0.9), 0.9
+    norm, gamma = ppo.Normalizer(1, 2, 0.9), 0.9
     reference, returns, seen = [], np.zeros(2), []
     for r, d in zip(rewards, dones):
         returns = gamma * returns + r
         seen.extend(returns)
         reference.append(np.clip(r / np.sqrt(np.var(seen) + 1e-8), -10, 10))  # the count's 1e-4 prior is negligible
         returns[d] = 0.0
-        np.testing.assert_allclose(norm(r, d), reference[-1], rtol=1e-3)
-    constant = ppo.RewardNormalizer(2, 0.9)
+        np.testing.assert_allclose(norm.reward(r, d), reference[-1], rtol=1e-3)
+    constant = ppo.Normalizer(1, 2, 0.9)
     for _ in range(50):  # one-step episodes of reward 1: the return's variance goes to 0, 1 / std is clipped
-        scaled = constant(np.ones(2), np.ones(2, bool))
+        scaled = constant.reward(np.ones(2), np.ones(2, bool))
     assert scaled.tolist() == [10.0, 10.0] and constant.returns.tolist() == [0.0, 0.0]
-    assert np.array_equal(ppo.RewardNormalizer(2, 0.9, enabled=False)(rewards[0], dones[0]), rewards[0])
+    assert np.array_equal(ppo.Normalizer(1, 2, 0.9, norm_reward=False).reward(rewards[0], dones[0]), rewards[0])
 
 
 # ---------------------------------------------------------------- 3. no bogus transitions, the truncation bootstrap
-class LoggingObsNormalizer(ppo.ObsNormalizer):
-    """Records each normalize() call: (input, mean, var, output)."""
+class LoggingNormalizer(ppo.Normalizer):
+    """Records each observation() call: (input, mean, var, output), the statistics as they normalised it."""
 
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
         self.calls = []
 
-    def normalize(self, obs):
-        out = super().normalize(obs)
-        self.calls.append((obs.copy(), self.mean.copy(), self.var.copy(), out.copy()))
+    def observation(self, obs, update):
+        out = super().observation(obs, update)
+        self.calls.append((obs.copy(), self.obs_rms.mean.copy(), self.obs_rms.var.copy(), out.copy()))
         return out
 
 
@@ -206,11 +205,11 @@ def test_batch_holds_only_real_transitions_and_truncations_keep_the_final_observ
     actor = ppo.Actor(4, envs.single_action_space, 16, layer_norm=False)
     with torch.no_grad():
         actor.log_std.fill_(1.5)  # std 4.5: many sampled actions lie outside the Box [-3, 3]
-    obs_norm, reward_norm = ppo.ObsNormalizer(4, enabled=False), ppo.RewardNormalizer(2, 0.99, enabled=False)
+    identity = ppo.Normalizer(4, 2, 0.99, norm_obs=False, norm_reward=False)
     next_obs, _ = envs.reset(seed=0)
     batches = []
     for _ in range(3):
-        D, next_obs, episodes = ppo.collect_rollout(envs, actor, obs_norm, reward_norm, next_obs, 100, "cpu")
+        D, next_obs, episodes = ppo.collect_rollout(envs, actor, identity, next_obs, 100, "cpu")
         batches.append({k: v.reshape(200, *v.shape[2:]) for k, v in D.items()})
     flat = {k: torch.cat([b[k] for b in batches]) for k in batches[0]}
 
@@ -229,21 +228,18 @@ def test_final_observation_is_normalised_with_the_statistics_of_the_observation_
     short_episodes(monkeypatch)
     envs = ppo.make_vector_env("Hopper-v5", 2)
     actor = ppo.Actor(11, envs.single_action_space, 16, layer_norm=False)
-    obs_norm = LoggingObsNormalizer(11)
+    normalizer = LoggingNormalizer(11, 2, 0.99)
     raw, _ = envs.reset(seed=0)
-    obs_norm.update(raw)
-    D, _, _ = ppo.collect_rollout(
-        envs, actor, obs_norm, ppo.RewardNormalizer(2, 0.99), obs_norm.normalize(raw), 30, "cpu"
-    )
-    batch_calls = [c for c in obs_norm.calls if len(c[0]) == 2]  # [0]: the reset, [t + 1]: step t
-    final_calls = [c for c in obs_norm.calls if len(c[0]) == 1]  # one per ended episode, in (t, env) order
+    D, _, _ = ppo.collect_rollout(envs, actor, normalizer, normalizer.observation(raw, update=True), 30, "cpu")
+    batch_calls = [c for c in normalizer.calls if c[0].ndim == 2]  # [0]: the reset, [t + 1]: step t
+    final_calls = [c for c in normalizer.calls if c[0].ndim == 1]  # one per ended episode, in (t, env) order
     ended = torch.nonzero(D["dones"]).tolist()
     assert len(final_calls) == len(ended) >= 8 and len(batch_calls) == 31  # 30 steps of 6-step episodes, two envs
     for (t, i), (_, mean, var, out) in zip(ended, final_calls):
         _, step_mean, step_var, step_out = batch_calls[t + 1]
         assert np.array_equal(mean, step_mean) and np.array_equal(var, step_var)  # the same statistics
-        assert np.array_equal(D["next_obs"][t, i].numpy(), out[0])  # s'_t is the normalised final observation
-        assert not np.array_equal(out[0], step_out[i])  # not the reset observation that replaced it
+        assert np.array_equal(D["next_obs"][t, i].numpy(), out)  # s'_t is the normalised final observation
+        assert not np.array_equal(out, step_out[i])  # not the reset observation that replaced it
         if t + 1 < 30:
             assert np.array_equal(D["obs"][t + 1].numpy(), step_out)  # and that batch call was step t's
 
@@ -415,9 +411,10 @@ def test_every_figure1_flag_changes_what_it_names(in_tmp, monkeypatch, name):
         if name != "num-steps"
         else [3e-4, 2.25e-4, 1.5e-4, 0.75e-4]
     )
-    assert out.obs_norm.enabled == (name != "no-norm-obs") and out.reward_norm.enabled == (name != "no-norm-reward")
-    assert (out.obs_norm.count > 400) == (name != "no-norm-obs")  # 401 observations seen, or none
-    assert (out.reward_norm.count > 400) == (name != "no-norm-reward")
+    norm = out.normalizer
+    assert norm.norm_obs == (name != "no-norm-obs") and norm.norm_reward == (name != "no-norm-reward")
+    assert (norm.obs_rms.count > 400) == (name != "no-norm-obs")  # 401 observations seen, or none
+    assert (norm.ret_rms.count > 400) == (name != "no-norm-reward")
     # 8 Adam steps at lr 3e-4, 8 at 1.5e-4: a dominant entropy bonus moves every log-std up by the full 0.0036
     # (seen: 0.0036 x3); without it the policy gradient moves them by less, in mixed directions (seen: |x| <= 0.0028)
     full_steps = torch.allclose(out.actor.log_std.detach(), torch.full((1, 3), 0.0036), atol=1e-4)
@@ -436,7 +433,7 @@ def test_both_configs_run_and_log(in_tmp, env_id, config):
         steps = [step for step, _ in scalars["charts/episodic_return"]]
         assert len(steps) > 5 and steps == sorted(steps) and 0 < steps[0] and steps[-1] <= 400
     else:
-        assert out.obs_norm.mean.shape == (223,) and out.actor.log_std.shape == (1, 38)
+        assert out.normalizer.obs_rms.mean.shape == (223,) and out.actor.log_std.shape == (1, 38)
 
 
 # ---------------------------------------------------------------- 6. learning
@@ -497,18 +494,18 @@ def test_saved_model_restores_the_normaliser_and_reproduces_the_deterministic_ev
     out = run("--save-model", "--eval-episodes", "3", "--seed", "7")
     path = f"{out.run_dir}/ppo_continuous.cleanrl_model"
     updates = []
-    monkeypatch.setattr(ppo.ObsNormalizer, "update", lambda self, obs: updates.append(obs))
+    monkeypatch.setattr(ppo.RunningMeanStd, "update", lambda self, x: updates.append(x))
     reloaded = ppo.main(["--eval-checkpoint", path, "--eval-episodes", "3", "--seed", "7", "--no-cuda"])
     assert reloaded.eval_returns == out.eval_returns
     assert updates == []  # evaluation never touches the statistics
-    saved = out.obs_norm.state_dict()
-    restored = reloaded.obs_norm.state_dict()
-    assert restored["count"] == saved["count"] > 400  # the training statistics, restored (401 observations)
-    assert np.array_equal(restored["mean"], saved["mean"]) and np.array_equal(restored["var"], saved["var"])
+    saved = out.normalizer.state_dict()
+    restored = reloaded.normalizer.state_dict()
+    assert restored["obs_rms_count"] == saved["obs_rms_count"] > 400  # the training statistics (401 observations)
+    assert all(np.array_equal(restored[k], v) for k, v in saved.items()) and len(restored) == len(saved) == 7
     assert torch.load(path, weights_only=False)["eval_return"] == pytest.approx(np.mean(out.eval_returns))
     # without the statistics the same weights act differently: the normaliser is part of the model
-    actor, _, _, saved_args, _ = ppo.load_checkpoint(path, "cpu")
-    fresh = ppo.evaluate(actor, ppo.ObsNormalizer(11), ppo.make_env(saved_args.env_id), 3, 7)
+    agent, saved_args, _ = ppo.load_checkpoint(path, "cpu")
+    fresh = ppo.evaluate(agent.actor, ppo.Normalizer(11, 1, 0.99), ppo.make_env(saved_args.env_id), 3, 7)
     assert fresh != out.eval_returns
 
 

@@ -74,7 +74,7 @@ def plain_and_fast(obs_dim=5, act_dim=2, hidden=32, seed=0):
     space = box([-2.0] * act_dim, [2.0] * act_dim)
     torch.manual_seed(seed)
     plain = sac_speed.plain_learner(obs_dim, space, args)
-    fast = sac.make_learner(obs_dim, space, args, torch.device("cpu"))
+    fast = sac.build(args, obs_dim, space, torch.device("cpu"))
     sac_speed.copy_plain_into(plain, fast)
     return plain, fast, args
 
@@ -236,7 +236,7 @@ def test_fast_update_gives_the_same_weights_as_the_plain_cleanrl_update():
         sac_speed.plain_update(plain, batch, step % 2 == 0, True, args)
         torch.manual_seed(100 + step)
         out = sac.update(fast, batch, step % 2 == 0, True, args)
-    reference = sac.make_learner(5, box([-2.0] * 2, [2.0] * 2), args, torch.device("cpu"))
+    reference = sac.build(args, 5, box([-2.0] * 2, [2.0] * 2), torch.device("cpu"))
     sac_speed.copy_plain_into(plain, reference)
     for name, before in initial.items():
         ours, theirs = getattr(fast, name).parameters(), getattr(reference, name).parameters()
@@ -254,11 +254,11 @@ def test_target_entropy_scale_sets_where_the_temperature_goes(scale, alpha_moves
     far above it alpha rises (CleanRL's default s = 1.0 gives -2 nats here)."""
     args = sac.Args(hidden_size=32, target_entropy_scale=scale)
     torch.manual_seed(0)
-    learner = sac.make_learner(5, box([-2.0] * 2, [2.0] * 2), args, torch.device("cpu"))
-    assert learner.target_entropy == -scale * 2
+    agent = sac.build(args, 5, box([-2.0] * 2, [2.0] * 2), torch.device("cpu"))
+    assert agent.target_entropy == -scale * 2
     torch.manual_seed(1)
-    sac.update(learner, random_batch(), True, True, args)
-    assert (learner.log_alpha.item() < 0) == (alpha_moves == "down") and learner.log_alpha.item() != 0
+    sac.update(agent, random_batch(), True, True, args)
+    assert (agent.log_alpha.item() < 0) == (alpha_moves == "down") and agent.log_alpha.item() != 0
 
 
 def test_delayed_policy_updates_count_as_cleanrl(in_tmp):
@@ -269,11 +269,11 @@ def test_delayed_policy_updates_count_as_cleanrl(in_tmp):
     def steps(opt):
         return next(iter(opt.state.values()))["step"].item()
 
-    L = out.learner
-    assert (steps(L.q_optimizer), steps(L.actor_optimizer), steps(L.a_optimizer)) == (199, 198, 198)
+    agent = out.agent
+    assert (steps(agent.q_optimizer), steps(agent.actor_optimizer), steps(agent.a_optimizer)) == (199, 198, 198)
     out = run("--no-autotune", "--alpha", "0.1", "--policy-frequency", "3")
-    assert steps(out.learner.actor_optimizer) == 66 * 3  # at 102, 105, ..., 297: 66 policy updates of 3 steps
-    assert out.learner.a_optimizer is None and out.learner.alpha.item() == pytest.approx(0.1)
+    assert steps(out.agent.actor_optimizer) == 66 * 3  # at 102, 105, ..., 297: 66 policy updates of 3 steps
+    assert out.agent.a_optimizer is None and out.agent.alpha.item() == pytest.approx(0.1)
 
 
 # ---------------------------------------------------------------- 5. runs on MuJoCo and DM-Control
@@ -295,7 +295,7 @@ def test_two_envs_take_one_update_per_vector_step(in_tmp):
     out = run("--num-envs", "2", "--total-timesteps", "400")
     assert len(out.buffer) == 400
     # vector steps 0..199 at global steps 0, 2, ..., 398; updates from global step 102: 149 of them
-    assert next(iter(out.learner.q_optimizer.state.values()))["step"].item() == 149
+    assert next(iter(out.agent.q_optimizer.state.values()))["step"].item() == 149
 
 
 def test_evaluation_follows_the_ppo_plus_protocol(monkeypatch):
@@ -370,12 +370,12 @@ def test_saved_model_reproduces_the_deterministic_eval_return(in_tmp):
     assert reloaded.eval_returns == out.eval_returns
     ckpt = torch.load(path, weights_only=False)
     assert ckpt["eval_return"] == pytest.approx(np.mean(out.eval_returns)) and ckpt["global_step"] == 300
-    learner, _ = sac.load_checkpoint(path, "cpu")
+    agent, _ = sac.load_checkpoint(path, "cpu")
     for name in ("qf", "qf_target"):
-        for p, q in zip(getattr(learner, name).parameters(), getattr(out.learner, name).parameters()):
+        for p, q in zip(getattr(agent, name).parameters(), getattr(out.agent, name).parameters()):
             assert torch.equal(p, q)
-    assert out.learner.log_alpha.item() != 0.0  # the temperature was tuned, and it comes back
-    assert torch.equal(learner.log_alpha, out.learner.log_alpha) and torch.equal(learner.alpha, out.learner.alpha)
+    assert out.agent.log_alpha.item() != 0.0  # the temperature was tuned, and it comes back
+    assert torch.equal(agent.log_alpha, out.agent.log_alpha) and torch.equal(agent.alpha, out.agent.alpha)
 
 
 def test_missing_checkpoint_is_one_error_line():
