@@ -44,8 +44,8 @@ class Args:
     """the tensorboard scalar to plot and tabulate"""
     window: int = 5
     """the trailing rolling mean over this many consecutive bins of each run (1: no smoothing)"""
-    bin_size: int = 20000
-    """env steps per bin: a value logged at step s goes to the bin round(s / bin_size) * bin_size (halves up)"""
+    bin_size: Optional[int] = None
+    """env steps per bin: s -> round(s / bin_size) * bin_size (halves up); default: the median logged eval spacing"""
     band: Literal["se", "std"] = "se"
     """the shaded band: standard error over seeds, or their standard deviation (the paper's Figs. 4-5 captions)"""
     out_dir: Optional[str] = None
@@ -178,6 +178,18 @@ def relabel(runs: Dict[Tuple[str, str, int], Run], label: str) -> Dict[Tuple[str
 
 
 # ---------------------------------------------------------------- maths
+def eval_spacing(runs) -> int:
+    """The default --bin-size of a figure: the lower median of the spacings between consecutive logged steps, pooled
+    over all its runs, each run's first logged step counting as its spacing from step 0 (the scripts first evaluate
+    at --eval-every). So each bin holds about one evaluation per run, whatever --eval-every was: PPO+ at 20000,
+    40000, ... and PPO at 20480, ..., 81920, 98304 (as many runs each) get 20000, the old fixed default. The lower
+    median is a spacing some run logged (an integer), and the odd short one (a truncated last rollout) does not move
+    it. 1 if no run has a positive step."""
+    spacings = np.concatenate([np.diff(np.unique(np.concatenate([[0], r.steps]))) for r in runs.values()])
+    spacings = np.sort(spacings[spacings > 0])
+    return int(spacings[(len(spacings) - 1) // 2]) if len(spacings) else 1
+
+
 def bin_and_smooth(steps, values, bin_size: int, window: int) -> Tuple[np.ndarray, np.ndarray]:
     """One run's curve: each step goes to the bin round(step / bin_size) * bin_size (halves up), values in one
     bin are averaged, then a trailing rolling mean over `window` consecutive bins of this run (min periods 1)."""
@@ -343,9 +355,13 @@ def write_table(path: Path, name: str, runs, key: str, resamples: int = 10000, s
     return aggregate
 
 
+MARKER_MAX_POINTS = 20  # a line of at most this many points also gets a marker at each (a 1-point line shows at all)
+
+
 def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_return", band: str = "se"):
     """One panel per env (sorted, ≤ 3 columns), one line per exp (same colour in every panel) with a ± SE (or ± std)
-    band of the binned, smoothed curves over seeds. Returns the figure."""
+    band of the binned, smoothed curves over seeds; markers on a line of ≤ MARKER_MAX_POINTS points. Returns the
+    figure."""
     envs = sorted({env for env, _, _ in runs})
     exps = sorted({exp for _, exp, _ in runs})
     palette = plt.get_cmap("tab10" if len(exps) <= 10 else "tab20")
@@ -375,7 +391,8 @@ def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_
                 continue
             bins, mean, se, n = curve_stats(curves)
             spread = se if band == "se" else se * np.sqrt(n)  # std(ddof=1) = SE * sqrt(n)
-            ax.plot(bins, mean, color=colours[exp], label=exp, lw=1.6)
+            marker = "o" if len(bins) <= MARKER_MAX_POINTS else None
+            ax.plot(bins, mean, color=colours[exp], label=exp, lw=1.6, marker=marker, ms=4)
             ax.fill_between(bins, mean - spread, mean + spread, color=colours[exp], alpha=0.2, lw=0)
         ax.set_title(env)
         ax.set_xlabel("env steps")
@@ -399,7 +416,7 @@ def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is read."""
     problems = [
         (args.window < 1, "--window must be at least 1"),
-        (args.bin_size <= 0, "--bin-size must be positive"),
+        (args.bin_size is not None and args.bin_size <= 0, "--bin-size must be positive"),
         (args.resamples < 1, "--resamples must be positive"),
         (not args.dirs, "give at least one DIR"),
     ]
@@ -467,7 +484,8 @@ def write_outputs(runs, name: str, out: Path, args: Args) -> List[Path]:
     out.mkdir(parents=True, exist_ok=True)
     table = out / f"{name}.md"
     write_table(table, name, runs, args.key, args.resamples, args.seed)
-    fig = plot(name, runs, args.bin_size, args.window, args.key, args.band)
+    bin_size = eval_spacing(runs) if args.bin_size is None else args.bin_size  # per figure, from its own runs
+    fig = plot(name, runs, bin_size, args.window, args.key, args.band)
     figure = out / f"{name}.png"
     fig.savefig(figure, dpi=120)
     plt.close(fig)

@@ -532,3 +532,94 @@ def test_the_interval_is_stratified_by_env():
     """Resampling within each env keeps one 0 and one 1 env, so every resample's IQM is 0.5; a bootstrap that pooled
     the envs would spread."""
     assert pr.iqm_with_ci([np.zeros(4), np.ones(4)], resamples=500) == (0.5, 0.5, 0.5)
+
+
+# ---------------------------------------------------------------- the default bin: the logged eval spacing
+SHORT_PPO_STEPS = (2048, 4096)  # ppo_continuous.py at --total-timesteps 6000 --eval-every 2000: whole rollouts of 2048
+SHORT_PLUS_STEPS = (5000,)  # ppo_plus_continuous.py there: one rollout of 5000, one evaluation at its end
+
+
+def main_figure(argv):
+    """pr.main(argv) -> the one figure it plotted (still open)."""
+    figures, plot = [], pr.plot
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pr, "plot", lambda *a, **k: figures.append(plot(*a, **k)) or figures[-1])
+        pr.main(argv)
+    assert len(figures) == 1
+    return figures[0]
+
+
+@pytest.fixture
+def short_sweep(tmp_path):
+    """The issue's sweep: `benchmark.sh --algos "ppo_plus ppo" --envs InvertedPendulum-v5 --seeds 1-2
+    --total-timesteps 6000 -- --eval-every 2000`, with the steps its runs logged; value = 10 * seed + k (k-th eval)."""
+    d = tmp_path / "short"
+    for exp, steps in (("ppo", SHORT_PPO_STEPS), ("ppo_plus", SHORT_PLUS_STEPS)):
+        (d / "logs" / exp).mkdir(parents=True)
+        for seed in (1, 2):
+            write_run(d / "runs", f"InvertedPendulum-v5__{exp}__{seed}__1", steps, [10.0 * seed + k for k in (1, 2)])
+            (d / "logs" / exp / f"InvertedPendulum-v5__{seed}.done").write_text("cmd\n")
+    return d
+
+
+def test_a_short_sweep_gets_a_curve_with_markers(short_sweep, tmp_path):
+    fig = main_figure([str(short_sweep), "--out-dir", str(tmp_path), "--resamples", "100"])
+    (ax,) = fig.axes
+    ppo, plus = ax.lines
+    assert (ppo.get_label(), plus.get_label()) == ("ppo", "ppo_plus")
+    # bin 2048: ppo's two evaluations are two points; ppo_plus's one (at 5000: round(2.44) -> 4096) is one point
+    np.testing.assert_array_equal(ppo.get_xdata(), [2048, 4096])
+    np.testing.assert_allclose(ppo.get_ydata(), [16.0, 16.5])  # seeds' running means 11, 11.5 and 21, 21.5
+    np.testing.assert_array_equal(plus.get_xdata(), [4096])
+    np.testing.assert_allclose(plus.get_ydata(), [16.0])
+    assert ppo.get_marker() == "o" and plus.get_marker() == "o"  # a 1-point line shows only through its marker
+    low, high = ax.get_xlim()
+    assert low <= 2048 and high >= 4096  # the old fixed 20000 put every point in bin 0: x from -0.055 to 0.055
+    assert "of 2048 steps" in fig._suptitle.get_text()
+    pr.plt.close(fig)
+
+
+def test_the_default_bin_is_the_lower_median_logged_eval_spacing(sweep, short_sweep):
+    def runs(*step_lists):
+        return {
+            ("A-v0", "x", s): pr.Run(pr.RunName("A-v0", "x", s, 1), None, np.array(st), np.ones(len(st)))
+            for s, st in enumerate(step_lists)
+        }
+
+    assert pr.eval_spacing(runs([2000, 4000, 6000])) == 2000  # --eval-every 2000, exact multiples (PPO+, SAC)
+    assert pr.eval_spacing(runs([5000])) == 5000  # a lone evaluation: its step from 0
+    assert pr.eval_spacing(runs(PPO_STEPS)) == 20480  # the truncated last rollout (16384) does not move the median
+    assert pr.eval_spacing(runs([0, 0, 3000, 3000, 6000])) == 3000  # an eval at 0, repeated steps: no 0 spacing
+    assert pr.eval_spacing(runs([0])) == 1
+    assert pr.eval_spacing(runs(PPO_STEPS, PLUS_STEPS)) == 20000  # the sweep fixture's mix: the old default
+    assert pr.eval_spacing(pr.load_runs(sweep / "runs", KEY)) == 20000
+    assert pr.eval_spacing(pr.load_runs(short_sweep / "runs", KEY)) == 2048  # 2048 x 4 and 5000 x 2
+
+
+def test_the_bin_follows_eval_every_unless_bin_size_is_given(tmp_path):
+    steps = (2000, 4000, 6000, 8000, 10000)  # --eval-every 2000 at 10000 steps
+    write_run(tmp_path / "runs", "Hopper-v5__sac__1__1", steps, [1.0, 2.0, 3.0, 4.0, 5.0])
+    argv = [str(tmp_path / "runs"), "--out-dir", str(tmp_path), "--resamples", "100", "--window", "1"]
+    fig = main_figure(argv)
+    np.testing.assert_array_equal(fig.axes[0].lines[0].get_xdata(), steps)
+    np.testing.assert_allclose(fig.axes[0].lines[0].get_ydata(), [1.0, 2.0, 3.0, 4.0, 5.0])
+    assert "of 2000 steps" in fig._suptitle.get_text()
+    pr.plt.close(fig)
+    fig = main_figure(argv + ["--bin-size", "4000"])  # 0.5 and 1 -> 4000; 1.5 and 2 -> 8000; 2.5 -> 12000
+    assert "of 4000 steps" in fig._suptitle.get_text()
+    np.testing.assert_array_equal(fig.axes[0].lines[0].get_xdata(), [4000, 8000, 12000])
+    np.testing.assert_allclose(fig.axes[0].lines[0].get_ydata(), [1.5, 3.5, 5.0])
+    pr.plt.close(fig)
+
+
+def test_markers_on_lines_of_at_most_20_points():
+    runs = {
+        ("A-v0", exp, 1): pr.Run(pr.RunName("A-v0", exp, 1, 1), None, np.arange(1, n + 1) * 1000, np.ones(n))
+        for exp, n in (("few", 20), ("many", 21))
+    }
+    fig = pr.plot("m", runs, 1000, 1, KEY)
+    few, many = fig.axes[0].lines
+    assert (len(few.get_xdata()), len(many.get_xdata())) == (20, 21)
+    assert few.get_marker() == "o" and many.get_marker() == "None"
+    assert pr.MARKER_MAX_POINTS == 20
+    pr.plt.close(fig)
