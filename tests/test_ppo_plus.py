@@ -416,9 +416,18 @@ def test_fixed_alpha_stays_fixed(in_tmp):
 
 
 # ---------------------------------------------------------------- 6. learning
-def test_learns_inverted_pendulum(in_tmp):
-    """Seeded short run: the deterministic policy must balance for 500+ steps (random policy: ~5 steps;
-    the run with a sign-flipped surrogate stays far below, checked once by hand, see README)."""
+@pytest.mark.parametrize("sign", [1, -1], ids=["learns", "sign_flipped_surrogate_does_not"])
+def test_learns_inverted_pendulum(in_tmp, monkeypatch, sign):
+    """Seeded short run: the deterministic policy must balance for 500+ steps (random policy: ~5 steps). Its negative
+    control (sign -1) is the same run with ppo_policy_loss given -advantages, so that every actor step descends the
+    clipped surrogate: it must stay far below, which shows that 500 tells learning from not learning. Sign +1 goes
+    through the same wrapper, bit for bit the unpatched run."""
+    policy_loss = ppo.ppo_policy_loss
+
+    def signed_policy_loss(newlogp, oldlogp, advantages, clip_coef):
+        return policy_loss(newlogp, oldlogp, sign * advantages, clip_coef)
+
+    monkeypatch.setattr(ppo, "ppo_policy_loss", signed_policy_loss)
     out = ppo.main(
         [
             "--env-id",
@@ -439,7 +448,15 @@ def test_learns_inverted_pendulum(in_tmp):
             "--no-cuda",
         ]
     )
-    assert max(ret for _, ret in out.eval_history) >= 500
+    best = max(ret for _, ret in out.eval_history)
+    # seen, evals at 2k ... 12k: sign +1: 44.4, 76.4, 1000, 1000, 280.2, 1000; sign -1: 2.0, 37.6, 60.0, 64.8, 68.4,
+    # 68.6. The flipped run does not stay at 2: descending the soft advantage also descends its entropy term, so the
+    # entropy collapses (-26.7 nats at 12k, alpha rising 1.0 -> 1.6) and the near-deterministic policy drifts to
+    # ~70-step episodes, the range of the learning run's first evals. 200 is ~3x its best and 2.5x below 500.
+    if sign > 0:
+        assert best >= 500, out.eval_history
+    else:
+        assert best < 200, out.eval_history
 
 
 # ---------------------------------------------------------------- 7. determinism

@@ -524,9 +524,19 @@ def test_trpo_step_refuses_advantages_that_would_broadcast_to_n_by_n():
 
 
 # ---------------------------------------------------------------- 5. learning
-def test_learns_inverted_pendulum(in_tmp):
-    """Seeded short run: the deterministic policy must balance for 900+ of 1000 steps (random policy: ~5 steps; with a
-    sign-flipped surrogate the same run stays far below, checked by hand, see README)."""
+@pytest.mark.parametrize("sign", [1, -1], ids=["learns", "sign_flipped_gradient_does_not"])
+def test_learns_inverted_pendulum(in_tmp, monkeypatch, sign):
+    """Seeded short run: the deterministic policy must balance for 900+ of 1000 steps (random policy: ~5 steps). Its
+    negative control (sign -1) is the same run with trpo_step given -advantages: the surrogate's gradient, and so the
+    natural step, points the other way, and the line search keeps the steps that lower the true surrogate (the same
+    run as negating surrogate(), which is linear in the advantages). It must stay far below, which shows that 900
+    tells learning from not learning. Sign +1 goes through the same wrapper, bit for bit the unpatched run."""
+    step = trpo.trpo_step
+
+    def signed_step(actor, obs, u, oldlogp, advantages, *trust_region):
+        return step(actor, obs, u, oldlogp, sign * advantages, *trust_region)
+
+    monkeypatch.setattr(trpo, "trpo_step", signed_step)
     out = trpo.main(
         [
             "--env-id",
@@ -543,7 +553,13 @@ def test_learns_inverted_pendulum(in_tmp):
             "--no-cuda",
         ]
     )
-    assert max(ret for _, ret in out.eval_history) >= 900
+    best = max(ret for _, ret in out.eval_history)
+    # seen, evals at 2048 ... 16384: sign +1: 67.8, 70.6, 168.2, 136.0, 192.2, 1000, 1000, 1000; sign -1: 6.2, 3.8,
+    # 3.4, 3.0, 2.4, 2.0, 2.0, 2.0 (falling at once). 50 is 8x the flipped run's best and far below 900.
+    if sign > 0:
+        assert best >= 900, out.eval_history
+    else:
+        assert best < 50, out.eval_history
 
 
 # ---------------------------------------------------------------- 6. determinism
