@@ -437,10 +437,18 @@ def test_both_configs_run_and_log(in_tmp, env_id, config):
 
 
 # ---------------------------------------------------------------- 6. learning
-def test_learns_inverted_pendulum(in_tmp):
+@pytest.mark.parametrize("sign", [1, -1], ids=["learns", "sign_flipped_surrogate_does_not"])
+def test_learns_inverted_pendulum(in_tmp, monkeypatch, sign):
     """Seeded short run: the deterministic policy must balance for 900+ of 1000 steps at the end (seen: 1000 from
-    12k steps on, for seeds 1, 2 and 3; random policy: ~5 steps; the same run with a sign-flipped surrogate
-    stays at 2, checked by hand, see README)."""
+    12k steps on, for seeds 1, 2 and 3; random policy: ~5 steps). Its negative control (sign -1) is the same run with
+    ppo_policy_loss given -advantages, so that every step descends the surrogate: it must stay far below, which
+    shows that 900 tells learning from not learning. Sign +1 goes through the same wrapper, the unpatched run."""
+    policy_loss = ppo.ppo_policy_loss
+
+    def signed_policy_loss(newlogp, oldlogp, advantages, clip_coef, norm_adv):
+        return policy_loss(newlogp, oldlogp, sign * advantages, clip_coef, norm_adv)
+
+    monkeypatch.setattr(ppo, "ppo_policy_loss", signed_policy_loss)
     out = ppo.main(
         [
             "--env-id",
@@ -459,7 +467,11 @@ def test_learns_inverted_pendulum(in_tmp):
             "--no-cuda",
         ]
     )
-    assert out.eval_history[-1][1] >= 900, out.eval_history
+    # seen, evals at 4k ... 20k: sign +1: 89.7, 136.7, 1000, 1000, 1000; sign -1: 4.0, 2.7, 2.3, 2.0, 2.0
+    if sign > 0:
+        assert out.eval_history[-1][1] >= 900, out.eval_history
+    else:
+        assert max(ret for _, ret in out.eval_history) < 50, out.eval_history
 
 
 # ---------------------------------------------------------------- 7. determinism
