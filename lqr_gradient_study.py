@@ -1,17 +1,12 @@
-# Revisiting Proximal Policy Optimization, §4.2 "Off-policy critic learning", Appendix E and Figure 3:
-# how well does the policy gradient implied by a learned Q-critic match the TRUE policy gradient?
-#
-# On a discrete-time LQR with a linear Gaussian actor everything is available in closed form
-# (P, V^π, Q^π, the discounted state second moment Σ_γ and ∇_K J), so the truth is computed exactly,
-# never estimated. Four critic configurations (Appendix E) are trained by TD on ONE shared policy
-# trajectory per run, as one batched ensemble, and every `eval_every` interactions the gradient implied
-# by each critic is compared to the analytic one (cosine similarity and relative error).
+# Figure 3 of "Revisiting Proximal Policy Optimization" (§4.2, Appendix E): the policy gradient implied by TD-trained
+# Q-critics against the exact ∇_K J of a random LQR with a linear Gaussian actor (all closed forms, never estimated).
+# Four critic configurations, one shared trajectory per run, one batched ensemble. Usage and outputs: docs/lqr.md.
 import csv
-import dataclasses
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from types import SimpleNamespace
 
 import matplotlib
 
@@ -52,7 +47,8 @@ class Args:
     results_dir: str = "results/lqr_gradient_study"
     """folder that receives the CSV and the Figure 3 style PNG"""
     quick: bool = False
-    """smoke-test scale (minutes on 2 cores): 2 runs, 40000 interactions, 500 TD updates per iteration, width 64"""
+    """smoke-test scale (about a minute on 2 cores): 2 runs, 40000 interactions, 500 TD updates per iteration,
+    width 64 (QUICK_OVERRIDES); flags given explicitly win"""
     dims: tuple[int, ...] = (2, 8, 16)
     """LQR state dimensions, one figure panel each (action dimension is max(1, n // 2))"""
     configs: tuple[str, ...] = CONFIGS
@@ -95,59 +91,170 @@ class Args:
     """states per chunk when evaluating the critics' gradients (bounds memory)"""
 
 
+# --quick: the smoke-test scale; parse_args puts it under the command line, so explicit flags win.
 QUICK_OVERRIDES = dict(num_runs=2, total_interactions=40000, td_updates_per_iter=500, hidden_size=64)
+POSITIVE_FIELDS = (
+    "num_runs",
+    "interactions_per_iter",
+    "td_updates_per_iter",
+    "eval_every",
+    "total_interactions",
+    "buffer_size",
+    "batch_size",
+    "hidden_size",
+    "threads",
+    "eval_chunk",
+)
 
 
-def finalize_args(args: Args) -> Args:
-    """Apply `--quick` and reject bad input with one clear line (SystemExit, non-zero exit)."""
-    if args.quick:
-        args = dataclasses.replace(args, **QUICK_OVERRIDES)
+def parse_args(argv=None) -> Args:
+    """tyro twice: the first pass reads --quick, the second parses on top of QUICK_OVERRIDES so explicit flags win."""
+    first = tyro.cli(Args, args=argv)
+    return tyro.cli(Args, args=argv, default=replace(first, **QUICK_OVERRIDES)) if first.quick else first
+
+
+def check_args(args: Args) -> None:
+    """Refuses flag values that cannot work, with one line each, before anything is built."""
     unknown = [c for c in args.configs if c not in CONFIGS]
-    if unknown or not args.configs:
-        raise SystemExit(
-            f"error: unknown configuration(s) {unknown or '(none given)'}; choose from {', '.join(CONFIGS)}"
-        )
-    if len(set(args.configs)) != len(args.configs):
-        raise SystemExit("error: --configs lists a configuration twice")
-    positive = (
-        "num_runs",
-        "interactions_per_iter",
-        "td_updates_per_iter",
-        "eval_every",
-        "total_interactions",
-        "buffer_size",
-        "batch_size",
-        "hidden_size",
-        "threads",
-        "eval_chunk",
-    )
-    for name in positive:
-        if getattr(args, name) <= 0:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if not args.dims or min(args.dims) <= 0:
-        raise SystemExit(f"error: --dims must be positive state dimensions, got {args.dims}")
-    if args.num_critics < 2 and "min-target" in args.configs:
-        raise SystemExit("error: min-target needs --num-critics >= 2")
-    if args.num_critics < 1 or args.score_samples < 2:
-        raise SystemExit("error: --num-critics must be >= 1 and --score-samples >= 2")
-    if args.eval_every % args.interactions_per_iter or args.total_interactions % args.eval_every:
-        raise SystemExit(
-            "error: --eval-every must be a multiple of --interactions-per-iter, "
-            "and --total-interactions a multiple of --eval-every"
-        )
-    if args.buffer_size < args.interactions_per_iter:
-        raise SystemExit("error: --buffer-size must hold at least one iteration (--interactions-per-iter)")
-    if not 0.0 < args.gamma < 1.0 or args.sigma <= 0 or args.learning_rate <= 0 or args.reward_scale <= 0:
-        raise SystemExit("error: need 0 < --gamma < 1 and positive --sigma, --learning-rate, --reward-scale")
-    if not 0.0 < args.gain_step <= 1.0 or not 0.0 < args.open_loop_radius < 1.0 / math.sqrt(args.gamma):
-        raise SystemExit("error: need 0 < --gain-step <= 1 and 0 < --open-loop-radius < 1/sqrt(gamma)")
-    return args
+    problems = [
+        (
+            bool(unknown) or not args.configs,
+            f"unknown configuration(s) {unknown or '(none given)'}; choose from {', '.join(CONFIGS)}",
+        ),
+        (len(set(args.configs)) != len(args.configs), "--configs lists a configuration twice"),
+        *[
+            (getattr(args, name) <= 0, f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+            for name in POSITIVE_FIELDS
+        ],
+        (not args.dims or min(args.dims) <= 0, f"--dims must be positive state dimensions, got {args.dims}"),
+        (args.num_critics < 2 and "min-target" in args.configs, "min-target needs --num-critics >= 2"),
+        (args.num_critics < 1 or args.score_samples < 2, "--num-critics must be >= 1 and --score-samples >= 2"),
+        (
+            args.eval_every % max(args.interactions_per_iter, 1) or args.total_interactions % max(args.eval_every, 1),
+            "--eval-every must be a multiple of --interactions-per-iter, "
+            "and --total-interactions a multiple of --eval-every",
+        ),
+        (
+            args.buffer_size < args.interactions_per_iter,
+            "--buffer-size must hold at least one iteration (--interactions-per-iter)",
+        ),
+        (
+            not 0.0 < args.gamma < 1.0 or args.sigma <= 0 or args.learning_rate <= 0 or args.reward_scale <= 0,
+            "need 0 < --gamma < 1 and positive --sigma, --learning-rate, --reward-scale",
+        ),
+        (
+            not 0.0 < args.gain_step <= 1.0
+            or not 0.0 < args.open_loop_radius < (1.0 / math.sqrt(args.gamma) if 0.0 < args.gamma < 1.0 else math.inf),
+            "need 0 < --gain-step <= 1 and 0 < --open-loop-radius < 1/sqrt(gamma)",
+        ),
+    ]
+    for failed, message in problems:
+        if failed:
+            raise SystemExit(f"error: {message}")
 
 
-# ----------------------------------------------------------------------------------------------------
-# LQR systems and exact closed forms (float64 numpy). Cost c = xᵀQx + uᵀRu, reward = -c,
-# x' = Ax + Bu + w, w ~ N(0, W), x₀ ~ N(0, S₀), actor u = Kx + σε, ε ~ N(0, I_m).
-# ----------------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------- critic configurations, replay buffer, batched critics
+def config_settings(config: str) -> dict:
+    """What each Appendix E configuration changes relative to the default (off-policy)."""
+    if config not in CONFIGS:
+        raise SystemExit(f"error: unknown configuration {config!r}; choose from {', '.join(CONFIGS)}")
+    return dict(on_policy=config == "on-policy", min_target=config == "min-target", layernorm=config != "no-layernorm")
+
+
+def buffer_window(config: str, args: Args) -> int:
+    """Newest transitions a configuration's critics may sample: only the current policy's
+    interactions_per_iter for on-policy (older data discarded), the whole replay buffer otherwise."""
+    return args.interactions_per_iter if config_settings(config)["on_policy"] else args.buffer_size
+
+
+class ReplayBuffer:
+    """FIFO storage of (s, a, r, s') per run, shared by all configurations of that run (the same data
+    distribution, Appendix E); configurations differ only in the window of newest transitions
+    they sample from (`buffer_window`)."""
+
+    def __init__(self, num_runs: int, capacity: int, n: int, m: int):
+        self.capacity, self.n, self.m = capacity, n, m
+        self.data = torch.zeros(num_runs, capacity, 2 * n + m + 1)
+        self.ptr, self.size = 0, 0
+
+    def add(self, states, actions, rewards, next_states):
+        rows = torch.cat(
+            [
+                torch.as_tensor(x, dtype=torch.float32)
+                for x in (states, actions, np.asarray(rewards)[..., None], next_states)
+            ],
+            dim=-1,
+        )
+        rows = rows[:, -self.capacity :]  # more than capacity at once: only the newest survive
+        self.data[:, (self.ptr + torch.arange(rows.shape[1])) % self.capacity] = rows
+        self.ptr = int((self.ptr + rows.shape[1]) % self.capacity)
+        self.size = min(self.size + rows.shape[1], self.capacity)
+
+    def newest_indices(self, window: int) -> torch.Tensor:
+        """Storage positions of the newest min(window, size) transitions, newest first."""
+        return (self.ptr - 1 - torch.arange(min(window, self.size))) % self.capacity
+
+    def contents(self, run: int, window: int) -> torch.Tensor:
+        """The transitions a configuration with this window can see, as rows [s, a, r, s']."""
+        return self.data[run, self.newest_indices(window)]
+
+    def sample(self, group_runs: torch.Tensor, group_windows: torch.Tensor, batch_size: int, generator):
+        """One minibatch per group (run, configuration), uniform over that group's window."""
+        windows = torch.clamp(group_windows, max=self.size)
+        offsets = (torch.rand(len(group_runs), batch_size, generator=generator) * windows[:, None]).long()
+        rows = self.data[group_runs[:, None], (self.ptr - 1 - offsets) % self.capacity]
+        n, m = self.n, self.m
+        return rows[..., :n], rows[..., n : n + m], rows[..., n + m], rows[..., n + m + 1 :]
+
+
+class BatchedCritic(torch.nn.Module):
+    """num_models independent PPO+ critics Q(s, a) as one batched-matmul network (weights
+    [num_models, in, out], torch.baddbmm): Linear -> LayerNorm -> tanh, twice, then Linear -> 1.
+    `layernorm` ([num_models] bool) switches LayerNorm off per model (the no-layernorm configuration)."""
+
+    def __init__(self, num_models: int, in_dim: int, hidden: int, layernorm, generator=None):
+        super().__init__()
+        sizes = [in_dim, hidden, hidden, 1]
+        self.weights, self.biases = torch.nn.ParameterList(), torch.nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):  # torch.nn.Linear's default initialisation
+            bound = 1.0 / math.sqrt(fan_in)
+            for plist, shape in (
+                (self.weights, (num_models, fan_in, fan_out)),
+                (self.biases, (num_models, 1, fan_out)),
+            ):
+                plist.append(torch.nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound))
+        self.ln_gain = torch.nn.Parameter(torch.ones(2, num_models, 1, hidden))
+        self.ln_bias = torch.nn.Parameter(torch.zeros(2, num_models, 1, hidden))
+        self.register_buffer("layernorm", torch.as_tensor(layernorm, dtype=torch.bool).reshape(num_models))
+
+    def forward(self, states, actions):
+        """states [num_models, N, n], actions [num_models, N, m] -> Q [num_models, N]."""
+        h = torch.cat([states, actions], dim=-1)
+        use_ln = self.layernorm[:, None, None]
+        for i in range(2):
+            h = torch.baddbmm(self.biases[i], h, self.weights[i])
+            normed = torch.nn.functional.layer_norm(h, h.shape[-1:]) * self.ln_gain[i] + self.ln_bias[i]
+            h = torch.tanh(torch.where(use_ln, normed, h))
+        return torch.baddbmm(self.biases[2], h, self.weights[2]).squeeze(-1)
+
+
+def make_ensemble(args: Args, n: int, generator=None):
+    """One batched ensemble for all runs x configurations x critics of dimension n. Groups are
+    (run, configuration), group = run * len(configs) + config; model = group * num_critics + critic.
+    Returns the critic and, per group, its run, buffer window and min-target flag."""
+    R, C = args.num_runs, args.num_critics
+    settings = [config_settings(c) for c in args.configs] * R
+    group_runs = torch.arange(R).repeat_interleave(len(args.configs))
+    group_windows = torch.tensor([buffer_window(c, args) for c in args.configs] * R)
+    min_target = torch.tensor([s["min_target"] for s in settings])
+    layernorm = torch.tensor([s["layernorm"] for s in settings]).repeat_interleave(C)
+    critic = BatchedCritic(len(settings) * C, n + action_dim(n), args.hidden_size, layernorm, generator)
+    return critic, group_runs, group_windows, min_target
+
+
+# ---------------------------------------------------------------- the math of the LQR
+# Exact closed forms (float64 numpy). Cost c = xᵀQx + uᵀRu, reward = -c, x' = Ax + Bu + w, w ~ N(0, W),
+# x₀ ~ N(0, S₀), actor u = Kx + σε, ε ~ N(0, I_m).
 @dataclass
 class LQRSystem:
     A: np.ndarray
@@ -270,123 +377,7 @@ def exact_critic(sys: LQRSystem, K: np.ndarray, sigma: float, gamma: float, rewa
     return critic
 
 
-def collect_rollout(systems, K: np.ndarray, sigma: float, gamma: float, num_steps: int, rng: np.random.Generator):
-    """One on-policy trajectory of num_steps interactions per system (vectorised over systems).
-    After each step the episode ends with probability 1 - γ and the next state is redrawn from
-    N(0, S₀); visited states are then distributed as the normalised discounted visitation d^π_γ, so
-    E_D[∇_u Q^π(s, Ks) sᵀ] = (1 - γ) ∇_K J exactly. The reset is a sampling device, not a terminal
-    state: the stored s' is always Ax + Bu + w and TD always bootstraps.
-    K: [R, m, n]. Returns float64 arrays s [R, T, n], a [R, T, m], cost [R, T], s' [R, T, n]."""
-    A, B, Qc, Rc = (np.stack([getattr(s, f) for s in systems]) for f in ("A", "B", "Q", "R"))
-    Lw = np.stack([np.linalg.cholesky(s.W) for s in systems])
-    L0 = np.stack([np.linalg.cholesky(s.S0) for s in systems])
-    num_sys, n, m = B.shape
-    eps = rng.standard_normal((num_steps, num_sys, m))
-    noise = np.einsum("rij,trj->tri", Lw, rng.standard_normal((num_steps, num_sys, n)))
-    fresh = np.einsum("rij,trj->tri", L0, rng.standard_normal((num_steps + 1, num_sys, n)))
-    resets = rng.random((num_steps, num_sys)) > gamma
-    states, actions = np.empty((num_sys, num_steps, n)), np.empty((num_sys, num_steps, m))
-    next_states, costs = np.empty((num_sys, num_steps, n)), np.empty((num_sys, num_steps))
-    x = fresh[-1]
-    for t in range(num_steps):
-        u = np.einsum("rmn,rn->rm", K, x) + sigma * eps[t]
-        x2 = np.einsum("rij,rj->ri", A, x) + np.einsum("rij,rj->ri", B, u) + noise[t]
-        states[:, t], actions[:, t], next_states[:, t] = x, u, x2
-        costs[:, t] = np.einsum("ri,rij,rj->r", x, Qc, x) + np.einsum("ri,rij,rj->r", u, Rc, u)
-        x = np.where(resets[t][:, None], fresh[t], x2)
-    return states, actions, costs, next_states
-
-
-# ----------------------------------------------------------------------------------------------------
-# Critic configurations, replay buffer and the batched critic ensemble.
-# ----------------------------------------------------------------------------------------------------
-def config_settings(config: str) -> dict:
-    """What each Appendix E configuration changes relative to the default (off-policy)."""
-    if config not in CONFIGS:
-        raise SystemExit(f"error: unknown configuration {config!r}; choose from {', '.join(CONFIGS)}")
-    return dict(on_policy=config == "on-policy", min_target=config == "min-target", layernorm=config != "no-layernorm")
-
-
-def buffer_window(config: str, args: Args) -> int:
-    """Newest transitions a configuration's critics may sample: only the current policy's
-    interactions_per_iter for on-policy (older data discarded), the whole replay buffer otherwise."""
-    return args.interactions_per_iter if config_settings(config)["on_policy"] else args.buffer_size
-
-
-class ReplayBuffer:
-    """FIFO storage of (s, a, r, s') per run, shared by all configurations of that run (the same data
-    distribution, Appendix E); configurations differ only in the window of newest transitions
-    they sample from (`buffer_window`)."""
-
-    def __init__(self, num_runs: int, capacity: int, n: int, m: int):
-        self.capacity, self.n, self.m = capacity, n, m
-        self.data = torch.zeros(num_runs, capacity, 2 * n + m + 1)
-        self.ptr, self.size = 0, 0
-
-    def add(self, states, actions, rewards, next_states):
-        rows = torch.cat(
-            [
-                torch.as_tensor(x, dtype=torch.float32)
-                for x in (states, actions, np.asarray(rewards)[..., None], next_states)
-            ],
-            dim=-1,
-        )
-        rows = rows[:, -self.capacity :]  # more than capacity at once: only the newest survive
-        self.data[:, (self.ptr + torch.arange(rows.shape[1])) % self.capacity] = rows
-        self.ptr = int((self.ptr + rows.shape[1]) % self.capacity)
-        self.size = min(self.size + rows.shape[1], self.capacity)
-
-    def newest_indices(self, window: int) -> torch.Tensor:
-        """Storage positions of the newest min(window, size) transitions, newest first."""
-        return (self.ptr - 1 - torch.arange(min(window, self.size))) % self.capacity
-
-    def contents(self, run: int, window: int) -> torch.Tensor:
-        """The transitions a configuration with this window can see, as rows [s, a, r, s']."""
-        return self.data[run, self.newest_indices(window)]
-
-    def sample(self, group_runs: torch.Tensor, group_windows: torch.Tensor, batch_size: int, generator):
-        """One minibatch per group (run, configuration), uniform over that group's window."""
-        windows = torch.clamp(group_windows, max=self.size)
-        offsets = (torch.rand(len(group_runs), batch_size, generator=generator) * windows[:, None]).long()
-        rows = self.data[group_runs[:, None], (self.ptr - 1 - offsets) % self.capacity]
-        n, m = self.n, self.m
-        return rows[..., :n], rows[..., n : n + m], rows[..., n + m], rows[..., n + m + 1 :]
-
-
-class BatchedCritic(torch.nn.Module):
-    """num_models independent PPO+ critics Q(s, a) as one batched-matmul network (weights
-    [num_models, in, out], torch.baddbmm): Linear -> LayerNorm -> tanh, twice, then Linear -> 1.
-    `layernorm` ([num_models] bool) switches LayerNorm off per model (the no-layernorm configuration)."""
-
-    def __init__(self, num_models: int, in_dim: int, hidden: int, layernorm, generator=None):
-        super().__init__()
-        sizes = [in_dim, hidden, hidden, 1]
-        self.weights, self.biases = torch.nn.ParameterList(), torch.nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):  # torch.nn.Linear's default initialisation
-            bound = 1.0 / math.sqrt(fan_in)
-            for plist, shape in (
-                (self.weights, (num_models, fan_in, fan_out)),
-                (self.biases, (num_models, 1, fan_out)),
-            ):
-                plist.append(torch.nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound))
-        self.ln_gain = torch.nn.Parameter(torch.ones(2, num_models, 1, hidden))
-        self.ln_bias = torch.nn.Parameter(torch.zeros(2, num_models, 1, hidden))
-        self.register_buffer("layernorm", torch.as_tensor(layernorm, dtype=torch.bool).reshape(num_models))
-
-    def forward(self, states, actions):
-        """states [num_models, N, n], actions [num_models, N, m] -> Q [num_models, N]."""
-        h = torch.cat([states, actions], dim=-1)
-        use_ln = self.layernorm[:, None, None]
-        for i in range(2):
-            h = torch.baddbmm(self.biases[i], h, self.weights[i])
-            normed = torch.nn.functional.layer_norm(h, h.shape[-1:]) * self.ln_gain[i] + self.ln_bias[i]
-            h = torch.tanh(torch.where(use_ln, normed, h))
-        return torch.baddbmm(self.biases[2], h, self.weights[2]).squeeze(-1)
-
-
-# ----------------------------------------------------------------------------------------------------
-# TD target, gradient estimators, cosine.
-# ----------------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------- the math of the critics' gradients
 def td_targets(rewards, q_next, gamma: float, min_target):
     """PPO+ critic targets without target network (Algorithm 1, line 12, computed under no-grad with
     the current critics). Plain (not soft) targets: for a fixed σ the entropy term only shifts Q^π by
@@ -440,60 +431,32 @@ def relative_error(g, g_true):
     return (g - g_true).flatten(-2).norm(dim=-1) / g_true.flatten(-2).norm(dim=-1).clamp_min(1e-30)
 
 
-# ----------------------------------------------------------------------------------------------------
-# The study.
-# ----------------------------------------------------------------------------------------------------
-def make_ensemble(args: Args, n: int, generator=None):
-    """One batched ensemble for all runs x configurations x critics of dimension n. Groups are
-    (run, configuration), group = run * len(configs) + config; model = group * num_critics + critic.
-    Returns the critic and, per group, its run, buffer window and min-target flag."""
-    R, C = args.num_runs, args.num_critics
-    settings = [config_settings(c) for c in args.configs] * R
-    group_runs = torch.arange(R).repeat_interleave(len(args.configs))
-    group_windows = torch.tensor([buffer_window(c, args) for c in args.configs] * R)
-    min_target = torch.tensor([s["min_target"] for s in settings])
-    layernorm = torch.tensor([s["layernorm"] for s in settings]).repeat_interleave(C)
-    critic = BatchedCritic(len(settings) * C, n + action_dim(n), args.hidden_size, layernorm, generator)
-    return critic, group_runs, group_windows, min_target
-
-
-def study_dimension(args: Args, n: int) -> list:
-    """All runs and configurations of one state dimension, trained as one batched ensemble
-    (Appendix E protocol). Returns CSV rows (dicts)."""
-    m, R, C = action_dim(n), args.num_runs, args.num_critics
-    rng = np.random.default_rng([args.seed, n])
-    gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-    systems = [make_system(n, [args.seed, n, run], args.open_loop_radius, args.process_noise) for run in range(R)]
-    K = np.zeros((R, m, n))  # K = 0 is stabilising: spectral_radius(A) < 1/√γ
-    critic, group_runs, group_windows, min_target = make_ensemble(args, n, gen)
-    G = len(group_runs)
-    optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
-    buffer = ReplayBuffer(R, args.buffer_size, n, m)
-    per_model = lambda x: x.repeat_interleave(C, dim=0)  # noqa: E731  [G, ...] -> [G*C, ...]
-    rows = []
-    for it in range(args.total_interactions // args.interactions_per_iter):
-        # Appendix E: interactions_per_iter on-policy interactions of the shared policy K ...
-        s, a, cost, s2 = collect_rollout(systems, K, args.sigma, args.gamma, args.interactions_per_iter, rng)
-        buffer.add(s, a, -args.reward_scale * cost, s2)
-        K_groups = torch.as_tensor(K, dtype=torch.float32)[group_runs]
-        # ... then td_updates_per_iter TD updates of every critic (each configuration from its window).
-        for _ in range(args.td_updates_per_iter):
-            bs, ba, br, bs2 = buffer.sample(group_runs, group_windows, args.batch_size, gen)
-            with torch.no_grad():
-                ba2 = bs2 @ K_groups.transpose(-1, -2) + args.sigma * torch.randn(ba.shape, generator=gen)
-                q_next = critic(per_model(bs2), per_model(ba2)).view(G, C, -1)
-                y = td_targets(br, q_next, args.gamma, min_target)
-            q = critic(per_model(bs), per_model(ba)).view(G, C, -1)
-            loss = ((q - y) ** 2).mean(-1).sum()  # independent critics: per-model losses summed
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-        interactions = (it + 1) * args.interactions_per_iter
-        if interactions % args.eval_every == 0:  # Figure 3: evaluated every eval_every interactions
-            rows += evaluate(args, n, interactions, critic, systems, K, s, group_runs, gen)
-        # The shared policy improves by the documented step; every configuration sees the same states.
-        K = np.stack([gain_step(sys, k, args.gamma, args.gain_step) for sys, k in zip(systems, K)])
-    return rows
+# ---------------------------------------------------------------- collecting, evaluating, outputs
+def collect_rollout(systems, K: np.ndarray, sigma: float, gamma: float, num_steps: int, rng: np.random.Generator):
+    """One on-policy trajectory of num_steps interactions per system (vectorised over systems).
+    After each step the episode ends with probability 1 - γ and the next state is redrawn from
+    N(0, S₀); visited states are then distributed as the normalised discounted visitation d^π_γ, so
+    E_D[∇_u Q^π(s, Ks) sᵀ] = (1 - γ) ∇_K J exactly. The reset is a sampling device, not a terminal
+    state: the stored s' is always Ax + Bu + w and TD always bootstraps.
+    K: [R, m, n]. Returns float64 arrays s [R, T, n], a [R, T, m], cost [R, T], s' [R, T, n]."""
+    A, B, Qc, Rc = (np.stack([getattr(s, f) for s in systems]) for f in ("A", "B", "Q", "R"))
+    Lw = np.stack([np.linalg.cholesky(s.W) for s in systems])
+    L0 = np.stack([np.linalg.cholesky(s.S0) for s in systems])
+    num_sys, n, m = B.shape
+    eps = rng.standard_normal((num_steps, num_sys, m))
+    noise = np.einsum("rij,trj->tri", Lw, rng.standard_normal((num_steps, num_sys, n)))
+    fresh = np.einsum("rij,trj->tri", L0, rng.standard_normal((num_steps + 1, num_sys, n)))
+    resets = rng.random((num_steps, num_sys)) > gamma
+    states, actions = np.empty((num_sys, num_steps, n)), np.empty((num_sys, num_steps, m))
+    next_states, costs = np.empty((num_sys, num_steps, n)), np.empty((num_sys, num_steps))
+    x = fresh[-1]
+    for t in range(num_steps):
+        u = np.einsum("rmn,rn->rm", K, x) + sigma * eps[t]
+        x2 = np.einsum("rij,rj->ri", A, x) + np.einsum("rij,rj->ri", B, u) + noise[t]
+        states[:, t], actions[:, t], next_states[:, t] = x, u, x2
+        costs[:, t] = np.einsum("ri,rij,rj->r", x, Qc, x) + np.einsum("ri,rij,rj->r", u, Rc, u)
+        x = np.where(resets[t][:, None], fresh[t], x2)
+    return states, actions, costs, next_states
 
 
 def evaluate(args: Args, n: int, interactions: int, critic, systems, K, states, group_runs, gen) -> list:
@@ -573,8 +536,49 @@ def plot_figure3(rows, args: Args, path: str):
     plt.close(fig)
 
 
-def main():
-    args = finalize_args(tyro.cli(Args))
+# ---------------------------------------------------------------- the study
+def study_dimension(args: Args, n: int) -> list:
+    """All runs and configurations of one state dimension, trained as one batched ensemble
+    (Appendix E protocol). Returns CSV rows (dicts)."""
+    m, R, C = action_dim(n), args.num_runs, args.num_critics
+    rng = np.random.default_rng([args.seed, n])
+    gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    systems = [make_system(n, [args.seed, n, run], args.open_loop_radius, args.process_noise) for run in range(R)]
+    K = np.zeros((R, m, n))  # K = 0 is stabilising: spectral_radius(A) < 1/√γ
+    critic, group_runs, group_windows, min_target = make_ensemble(args, n, gen)
+    G = len(group_runs)
+    optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    buffer = ReplayBuffer(R, args.buffer_size, n, m)
+    per_model = lambda x: x.repeat_interleave(C, dim=0)  # noqa: E731  [G, ...] -> [G*C, ...]
+    rows = []
+    for it in range(args.total_interactions // args.interactions_per_iter):
+        # Appendix E: interactions_per_iter on-policy interactions of the shared policy K ...
+        s, a, cost, s2 = collect_rollout(systems, K, args.sigma, args.gamma, args.interactions_per_iter, rng)
+        buffer.add(s, a, -args.reward_scale * cost, s2)
+        K_groups = torch.as_tensor(K, dtype=torch.float32)[group_runs]
+        # ... then td_updates_per_iter TD updates of every critic (each configuration from its window).
+        for _ in range(args.td_updates_per_iter):
+            bs, ba, br, bs2 = buffer.sample(group_runs, group_windows, args.batch_size, gen)
+            with torch.no_grad():
+                ba2 = bs2 @ K_groups.transpose(-1, -2) + args.sigma * torch.randn(ba.shape, generator=gen)
+                q_next = critic(per_model(bs2), per_model(ba2)).view(G, C, -1)
+                y = td_targets(br, q_next, args.gamma, min_target)
+            q = critic(per_model(bs), per_model(ba)).view(G, C, -1)
+            loss = ((q - y) ** 2).mean(-1).sum()  # independent critics: per-model losses summed
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        interactions = (it + 1) * args.interactions_per_iter
+        if interactions % args.eval_every == 0:  # Figure 3: evaluated every eval_every interactions
+            rows += evaluate(args, n, interactions, critic, systems, K, s, group_runs, gen)
+        # The shared policy improves by the documented step; every configuration sees the same states.
+        K = np.stack([gain_step(sys, k, args.gamma, args.gain_step) for sys, k in zip(systems, K)])
+    return rows
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    check_args(args)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
@@ -596,9 +600,11 @@ def main():
             }
             print(f"{n:>3}D {config:<13} mean cosine pathwise {mean['pathwise']:+.3f} score {mean['score']:+.3f}")
         print(f"    {n}D done after {time.time() - start:.0f}s", flush=True)
-    write_csv(rows, os.path.join(args.results_dir, CSV_NAME))
-    plot_figure3(rows, args, os.path.join(args.results_dir, FIGURE_NAME))
-    print(f"wrote {os.path.join(args.results_dir, CSV_NAME)} and {FIGURE_NAME} ({time.time() - start:.0f}s)")
+    csv_path, figure_path = os.path.join(args.results_dir, CSV_NAME), os.path.join(args.results_dir, FIGURE_NAME)
+    write_csv(rows, csv_path)
+    plot_figure3(rows, args, figure_path)
+    print(f"wrote {csv_path} and {FIGURE_NAME} ({time.time() - start:.0f}s)")
+    return SimpleNamespace(args=args, rows=rows, csv_path=csv_path, figure_path=figure_path)
 
 
 if __name__ == "__main__":

@@ -1,10 +1,12 @@
 """Tests of lqr_gradient_study.py (Revisiting PPO §4.2, Appendix E, Figure 3): exact LQR closed forms
-against Monte Carlo and finite differences, the gradient estimators against an exact critic, what each
-configuration flag changes, and the CLI's outputs. Seeded; well under two minutes on 2 cores."""
+against Monte Carlo and finite differences, the gradient estimators and evaluate() against an exact critic,
+critics trained at a small scale against the true gradient, what each configuration flag and --quick change,
+check_args, and the CLI's outputs. Seeded; well under two minutes on 2 cores."""
 
 import csv
 import dataclasses
 import os
+import re
 import subprocess
 import sys
 
@@ -134,7 +136,9 @@ def small_args(**overrides):
         batch_size=32,
         hidden_size=16,
     )
-    return lqr.finalize_args(dataclasses.replace(lqr.Args(), **{**base, **overrides}))
+    args = dataclasses.replace(lqr.Args(), **{**base, **overrides})
+    lqr.check_args(args)
+    return args
 
 
 def test_on_policy_window_holds_only_current_iteration():
@@ -222,6 +226,8 @@ def test_cli_writes_csv_and_figure_deterministically(tmp_path):
     assert len(rows) == 2 * 4 * 2 * 2 * 2 * 2
     assert {r["configuration"] for r in rows} == set(lqr.CONFIGS)
     assert {int(r["interactions"]) for r in rows} == {1000, 2000}
+    # Numbers only: this tiny run trains too little to point anywhere. That the gradients point the right way is
+    # checked by test_evaluate_scores_the_exact_critic_as_the_true_gradient and test_trained_off_policy_critics_*.
     assert all(-1.0 <= float(r["cosine"]) <= 1.0 and float(r["relative_error"]) >= 0.0 for r in rows)
     with open(out / lqr.FIGURE_NAME, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(out / lqr.FIGURE_NAME) > 10000
@@ -240,7 +246,143 @@ def test_bad_input_is_one_clear_error_line(tmp_path, flags):
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
-def test_quick_overrides_are_applied():
-    quick = lqr.finalize_args(lqr.Args(quick=True))
-    assert all(getattr(quick, k) == v for k, v in lqr.QUICK_OVERRIDES.items())
-    assert quick.total_interactions // quick.eval_every >= 2
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (dict(interactions_per_iter=0), "--interactions-per-iter must be positive"),
+        (dict(eval_every=0), "--eval-every must be positive"),
+        (dict(dims=()), "--dims must be positive"),
+        (dict(gamma=0.0), "0 < --gamma < 1"),
+        (dict(gamma=-0.5), "0 < --gamma < 1"),
+        (dict(open_loop_radius=1.01), "--open-loop-radius < 1/sqrt(gamma)"),
+        (dict(configs=("off-policy", "off-policy")), "lists a configuration twice"),
+    ],
+)
+def test_check_args_names_the_first_problem(overrides, message):
+    """Every condition of check_args is evaluated; those after the failing one must not crash on its value."""
+    with pytest.raises(SystemExit, match=f"^error: .*{re.escape(message)}"):
+        lqr.check_args(dataclasses.replace(lqr.Args(), **overrides))
+
+
+def record_study(monkeypatch):
+    """Wraps the study's pieces to record what main() really runs: per iteration the number of systems (runs) and
+    interactions of the rollout and the TD minibatches (updates) that follow it; per dimension the ensemble's shape."""
+    log = dict(rollouts=[], updates=[], first_layers=[])
+    real_rollout, real_sample, real_ensemble = lqr.collect_rollout, lqr.ReplayBuffer.sample, lqr.make_ensemble
+
+    def rollout(systems, K, sigma, gamma, num_steps, rng):
+        log["rollouts"].append((len(systems), num_steps))
+        log["updates"].append(0)
+        return real_rollout(systems, K, sigma, gamma, num_steps, rng)
+
+    def sample(self, *args, **kwargs):
+        log["updates"][-1] += 1
+        return real_sample(self, *args, **kwargs)
+
+    def ensemble(args, n, generator=None):
+        out = real_ensemble(args, n, generator)
+        log["first_layers"].append(tuple(out[0].weights[0].shape))  # [models, n + m, hidden]
+        return out
+
+    monkeypatch.setattr(lqr, "collect_rollout", rollout)
+    monkeypatch.setattr(lqr.ReplayBuffer, "sample", sample)
+    monkeypatch.setattr(lqr, "make_ensemble", ensemble)
+    return log
+
+
+def test_quick_runs_the_documented_scale_and_explicit_flags_win(tmp_path, monkeypatch):
+    """--quick is docs/lqr.md's smoke test: 2 runs, 40k interactions, 500 TD updates per iteration, 64 hidden units.
+    What the study then really runs is recorded; flags given with --quick win (here, to keep it cheap: 1 run,
+    iterations of 20,000 interactions, minibatches of 32, one configuration, no figure)."""
+    parsed = lqr.parse_args(["--quick"])
+    quick = (parsed.num_runs, parsed.total_interactions, parsed.td_updates_per_iter, parsed.hidden_size)
+    assert quick == (2, 40000, 500, 64)
+    assert (parsed.interactions_per_iter, parsed.eval_every, parsed.batch_size) == (5000, 20000, 250)  # defaults
+    log = record_study(monkeypatch)
+    monkeypatch.setattr(lqr, "plot_figure3", lambda rows, args, path: None)
+    explicit = ["--num-runs", "1", "--interactions-per-iter", "20000", "--batch-size", "32", "--configs", "off-policy"]
+    out = lqr.main(["--quick", *explicit, "--dims", "2", "--threads", "1", "--results-dir", str(tmp_path)])
+    assert (out.args.num_runs, out.args.interactions_per_iter, out.args.batch_size) == (1, 20000, 32)
+    assert log["rollouts"] == [(1, 20000)] * 2  # 1 run; 40,000 interactions in all
+    assert log["updates"] == [500] * 2  # 500 TD updates after every rollout
+    assert log["first_layers"] == [(1 * 1 * 2, 2 + 1, 64)]  # 1 run x 1 configuration x 2 critics, width 64
+    with open(out.csv_path) as f:
+        rows = list(csv.DictReader(f))
+    assert {(r["run"], r["interactions"]) for r in rows} == {("0", "20000"), ("0", "40000")}
+    assert len(rows) == 2 * 2 * 2  # evaluations x critics x estimators
+
+
+def exact_ensemble_critic(systems, K, model_runs, gamma, reward_scale):
+    """The exact reward_scale * Q^π of each model's run as a batched critic (states [M, N, n], actions [M, N, m])."""
+    Ps = [lqr.lyapunov_P(s, k, gamma) for s, k in zip(systems, K)]
+    H = torch.tensor(np.stack([lqr.q_matrix(s, P, gamma) for s, P in zip(systems, Ps)]), dtype=torch.float32)
+    const = torch.tensor([lqr.q_constant(s, P, SIGMA, gamma) for s, P in zip(systems, Ps)], dtype=torch.float32)
+
+    def critic(states, actions):
+        z = torch.cat([states, actions], dim=-1)
+        return -reward_scale * (((z @ H[model_runs]) * z).sum(-1) + const[model_runs, None])
+
+    return critic
+
+
+def visitation_states(systems, K, gamma, num_states, seed):
+    """States whose empirical second moment is exactly (1 - γ) Σ_γ of each run: a critic equal to Q^π then gives
+    E_D[∇_u Q^π(s, Ks) sᵀ] = -(1 - γ) ∇_K J to float precision, with no sampling error."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for s, k in zip(systems, K):
+        z = rng.standard_normal((num_states, s.A.shape[0]))
+        z = z @ np.linalg.inv(np.linalg.cholesky(z.T @ z / num_states)).T  # second moment exactly I
+        out.append(z @ np.linalg.cholesky((1 - gamma) * lqr.discounted_state_cov(s, k, SIGMA, gamma)).T)
+    return np.stack(out)
+
+
+def test_evaluate_scores_the_exact_critic_as_the_true_gradient():
+    """evaluate() on the exact Q^π of each run: cosine 1 and relative error ~0 for the pathwise estimator, per row.
+    A wrong sign, a missing factor (2, 1 - γ, reward_scale), a transpose or a truth taken from the wrong run breaks it;
+    the two runs' true gradients point in clearly different directions, so a mix-up cannot pass."""
+    n, gamma, reward_scale = 4, 0.9, 0.01
+    args = small_args(dims=(n,), gamma=gamma, reward_scale=reward_scale, sigma=SIGMA, eval_chunk=700)
+    systems = [lqr.make_system(n, [3, n, run]) for run in range(args.num_runs)]
+    K = np.stack([lqr.gain_step(s, np.zeros((lqr.action_dim(n), n)), gamma, 0.5) for s in systems])
+    truths = [lqr.target_gradient(s, k, SIGMA, gamma, reward_scale) for s, k in zip(systems, K)]
+    assert lqr.cosine_similarity(*(torch.as_tensor(t) for t in truths)).item() < 0.9
+    _, group_runs, _, _ = lqr.make_ensemble(args, n, torch.Generator().manual_seed(0))
+    model_runs = group_runs.repeat_interleave(args.num_critics)
+    critic = exact_ensemble_critic(systems, K, model_runs, gamma, reward_scale)
+    states = visitation_states(systems, K, gamma, 3000, seed=6)
+    rows = lqr.evaluate(args, n, 1000, critic, systems, K, states, group_runs, torch.Generator().manual_seed(7))
+    assert len(rows) == len(model_runs) * 2
+    assert [r["run"] for r in rows if r["estimator"] == "pathwise"] == model_runs.tolist()
+    for r in rows:
+        if r["estimator"] == "pathwise":
+            assert r["cosine"] > 1 - 1e-5 and r["relative_error"] < 1e-3, r
+        else:  # the score-function estimator is unbiased but noisy
+            assert r["cosine"] > 0.95 and r["relative_error"] < 0.35, r
+    flipped = lambda s, u: -critic(s, u)  # noqa: E731  a critic of the cost: exactly the opposite direction
+    rows = lqr.evaluate(args, n, 1000, flipped, systems, K, states, group_runs, torch.Generator().manual_seed(7))
+    assert all(r["cosine"] < -1 + 1e-5 for r in rows if r["estimator"] == "pathwise")
+
+
+def test_trained_off_policy_critics_point_along_the_true_gradient():
+    """End to end at a small seeded scale (2-D, γ = 0.9, 3 iterations of 1,000 interactions and 500 TD updates): the
+    critics TD learns from the buffer must imply nearly the true gradient. A reward of the wrong sign or scale, a
+    broken TD target or a wrong truth gives a cosine near -1 or a relative error far above the bound."""
+    args = small_args(
+        num_runs=1,
+        configs=("off-policy",),
+        interactions_per_iter=1000,
+        eval_every=1000,
+        total_interactions=3000,
+        td_updates_per_iter=500,
+        buffer_size=5000,
+        batch_size=64,
+        hidden_size=32,
+        gamma=0.9,
+    )
+    rows = lqr.study_dimension(args, 2)
+    last = [r for r in rows if r["interactions"] == 3000]
+    assert len(last) == args.num_critics * 2
+    for r in last:
+        assert r["cosine"] > (0.98 if r["estimator"] == "pathwise" else 0.9), r
+        assert r["relative_error"] < (0.25 if r["estimator"] == "pathwise" else 0.5), r
