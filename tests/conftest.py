@@ -1,3 +1,4 @@
+import inspect
 import json
 import os
 import subprocess
@@ -142,6 +143,21 @@ def assert_same_seed_gives_identical_metrics(run, tmp_path, monkeypatch, *flags)
     a, b = ({tag: v for tag, v in r.items() if not timing(tag)} for r in runs)
     assert a.keys() == b.keys() and len(a) > 10
     assert a == b
+
+
+def scale_advantages(monkeypatch, module, name: str, sign: int) -> None:
+    """Replaces module.name, a function with an `advantages` argument, by one that passes sign * advantages on: with
+    sign -1 every policy step goes down its objective instead of up (a learning test's negative control); with +1 it
+    is the unpatched call, number for number."""
+    fn = getattr(module, name)
+    signature = inspect.signature(fn)
+
+    def scaled(*args, **kwargs):
+        bound = signature.bind(*args, **kwargs)
+        bound.arguments["advantages"] = sign * bound.arguments["advantages"]
+        return fn(*bound.args, **bound.kwargs)
+
+    monkeypatch.setattr(module, name, scaled)
 
 
 def assert_one_error_line(script: str, args, message: str) -> None:

@@ -636,19 +636,7 @@ def test_a_sweep_runs_as_a_job_array_on_a_real_slurm(slurm, tmp_path):
         "--workers",
         "2",
     ]
-    flags = [
-        "--",
-        "--num-steps",
-        "200",
-        "--minibatch-size",
-        "100",
-        "--buffer-size",
-        "400",
-        "--eval-every",
-        "200",
-        "--eval-episodes",
-        "1",
-    ]
+    flags = "-- --num-steps 200 --minibatch-size 100 --buffer-size 400 --eval-every 200 --eval-episodes 1".split()
     sweep = [*options, *flags]
     # an array held in the queue: the real squeue shows it, so its runs cannot be submitted again
     held, _ = submit(slurm, "--envs", ENV, *options, "--sbatch-args", "--hold", *flags)

@@ -19,26 +19,17 @@ from conftest import (
     offline_wandb_log,
     read_scalars,
     reference_gae,
+    scale_advantages,
 )
 from gymnasium.wrappers.utils import RunningMeanStd as GymRunningMeanStd
 from torch.distributions import Normal
 
 import ppo_continuous as ppo
 
-TINY = [
-    "--num-steps",
-    "200",
-    "--total-timesteps",
-    "400",
-    "--update-epochs",
-    "2",
-    "--eval-episodes",
-    "1",
-    "--eval-every",
-    "200",
-    "--no-progress-bar",
-    "--no-cuda",
-]
+TINY = (
+    "--num-steps 200 --total-timesteps 400 --update-epochs 2 --eval-episodes 1 "
+    "--eval-every 200 --no-progress-bar --no-cuda"
+).split()
 LOSS_KEYS = {
     "losses/value_loss",
     "losses/policy_loss",
@@ -306,17 +297,7 @@ def test_train_bootstraps_truncations_from_the_final_observation(in_tmp, monkeyp
             ),
         ),
         (
-            [
-                "--config",
-                "ours",
-                "--hidden-size",
-                "64",
-                "--no-layer-norm",
-                "--num-steps",
-                "1000",
-                "--update-epochs",
-                "3",
-            ],
+            "--config ours --hidden-size 64 --no-layer-norm --num-steps 1000 --update-epochs 3".split(),
             dict(
                 hidden_size=64, layer_norm=False, num_steps=1000, num_minibatches=4, minibatch_size=250, update_epochs=3
             ),
@@ -443,29 +424,12 @@ def test_learns_inverted_pendulum(in_tmp, monkeypatch, sign):
     12k steps on, for seeds 1, 2 and 3; random policy: ~5 steps). Its negative control (sign -1) is the same run with
     ppo_policy_loss given -advantages, so that every step descends the surrogate: it must stay far below, which
     shows that 900 tells learning from not learning. Sign +1 goes through the same wrapper, the unpatched run."""
-    policy_loss = ppo.ppo_policy_loss
-
-    def signed_policy_loss(newlogp, oldlogp, advantages, clip_coef, norm_adv):
-        return policy_loss(newlogp, oldlogp, sign * advantages, clip_coef, norm_adv)
-
-    monkeypatch.setattr(ppo, "ppo_policy_loss", signed_policy_loss)
+    scale_advantages(monkeypatch, ppo, "ppo_policy_loss", sign)
     out = ppo.main(
-        [
-            "--env-id",
-            "InvertedPendulum-v5",
-            "--num-steps",
-            "1000",
-            "--minibatch-size",
-            "100",
-            "--total-timesteps",
-            "20000",
-            "--eval-every",
-            "4000",
-            "--eval-episodes",
-            "3",
-            "--no-progress-bar",
-            "--no-cuda",
-        ]
+        (
+            "--env-id InvertedPendulum-v5 --num-steps 1000 --minibatch-size 100 --total-timesteps 20000 "
+            "--eval-every 4000 --eval-episodes 3 --no-progress-bar --no-cuda"
+        ).split()
     )
     # seen, evals at 4k ... 20k: sign +1: 89.7, 136.7, 1000, 1000, 1000; sign -1: 4.0, 2.7, 2.3, 2.0, 2.0
     if sign > 0:

@@ -17,33 +17,17 @@ from conftest import (
     offline_wandb_log,
     read_scalars,
     reference_gae,
+    scale_advantages,
 )
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
 import ppo_plus_continuous as ppo
 
-TINY = [
-    "--num-steps",
-    "200",
-    "--minibatch-size",
-    "50",
-    "--buffer-size",
-    "400",
-    "--total-timesteps",
-    "400",
-    "--update-epochs",
-    "2",
-    "--eval-episodes",
-    "1",
-    "--eval-every",
-    "200",
-    "--num-action-samples",
-    "2",
-    "--hidden-size",
-    "64",
-    "--no-progress-bar",
-    "--no-cuda",
-]
+TINY = (
+    "--num-steps 200 --minibatch-size 50 --buffer-size 400 --total-timesteps 400 "
+    "--update-epochs 2 --eval-episodes 1 --eval-every 200 --num-action-samples 2 "
+    "--hidden-size 64 --no-progress-bar --no-cuda"
+).split()
 LOSS_KEYS = {
     "losses/qf_loss",
     "losses/qf_values",
@@ -310,24 +294,11 @@ def test_temperature_is_tuned_towards_minus_half_a_nat_per_action_dim(
 
 def test_explained_variance_is_logged_and_rises_as_the_critics_fit(in_tmp):
     out = ppo.main(
-        [
-            "--env-id",
-            "InvertedPendulum-v5",
-            "--num-steps",
-            "1000",
-            "--minibatch-size",
-            "100",
-            "--buffer-size",
-            "10000",
-            "--total-timesteps",
-            "5000",
-            "--eval-every",
-            "5000",
-            "--eval-episodes",
-            "1",
-            "--no-progress-bar",
-            "--no-cuda",
-        ]
+        (
+            "--env-id InvertedPendulum-v5 --num-steps 1000 --minibatch-size 100 --buffer-size 10000 "
+            "--total-timesteps 5000 --eval-every 5000 --eval-episodes 1 --no-progress-bar "
+            "--no-cuda"
+        ).split()
     )
     ev = [v for _, v in read_scalars(out.run_dir)["losses/explained_variance"]]
     assert len(ev) == 5 and all(v <= 1.0 for v in ev)
@@ -422,31 +393,13 @@ def test_learns_inverted_pendulum(in_tmp, monkeypatch, sign):
     control (sign -1) is the same run with ppo_policy_loss given -advantages, so that every actor step descends the
     clipped surrogate: it must stay far below, which shows that 500 tells learning from not learning. Sign +1 goes
     through the same wrapper, bit for bit the unpatched run."""
-    policy_loss = ppo.ppo_policy_loss
-
-    def signed_policy_loss(newlogp, oldlogp, advantages, clip_coef):
-        return policy_loss(newlogp, oldlogp, sign * advantages, clip_coef)
-
-    monkeypatch.setattr(ppo, "ppo_policy_loss", signed_policy_loss)
+    scale_advantages(monkeypatch, ppo, "ppo_policy_loss", sign)
     out = ppo.main(
-        [
-            "--env-id",
-            "InvertedPendulum-v5",
-            "--num-steps",
-            "1000",
-            "--minibatch-size",
-            "100",
-            "--buffer-size",
-            "10000",
-            "--total-timesteps",
-            "12000",
-            "--eval-every",
-            "2000",
-            "--eval-episodes",
-            "5",
-            "--no-progress-bar",
-            "--no-cuda",
-        ]
+        (
+            "--env-id InvertedPendulum-v5 --num-steps 1000 --minibatch-size 100 --buffer-size 10000 "
+            "--total-timesteps 12000 --eval-every 2000 --eval-episodes 5 --no-progress-bar "
+            "--no-cuda"
+        ).split()
     )
     best = max(ret for _, ret in out.eval_history)
     # seen, evals at 2k ... 12k: sign +1: 44.4, 76.4, 1000, 1000, 280.2, 1000; sign -1: 2.0, 37.6, 60.0, 64.8, 68.4,

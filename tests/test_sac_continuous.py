@@ -26,24 +26,10 @@ import sac_continuous as sac
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import sac_speed  # noqa: E402  (the plain CleanRL-shaped update the benchmark times)
 
-TINY = [
-    "--total-timesteps",
-    "300",
-    "--learning-starts",
-    "100",
-    "--batch-size",
-    "32",
-    "--hidden-size",
-    "32",
-    "--eval-every",
-    "200",
-    "--eval-episodes",
-    "1",
-    "--log-every",
-    "50",
-    "--no-progress-bar",
-    "--no-cuda",
-]
+TINY = (
+    "--total-timesteps 300 --learning-starts 100 --batch-size 32 --hidden-size 32 "
+    "--eval-every 200 --eval-episodes 1 --log-every 50 --no-progress-bar --no-cuda"
+).split()
 LOSS_KEYS = {
     "losses/qf1_values",
     "losses/qf2_values",
@@ -312,24 +298,11 @@ def test_evaluation_follows_the_ppo_plus_protocol(monkeypatch):
 
 
 # ---------------------------------------------------------------- 6. learning
-LEARN = [
-    "--env-id",
-    "Pendulum-v1",
-    "--hidden-size",
-    "64",
-    "--batch-size",
-    "128",
-    "--learning-starts",
-    "500",
-    "--total-timesteps",
-    "4000",
-    "--eval-every",
-    "500",
-    "--eval-episodes",
-    "3",
-    "--no-progress-bar",
-    "--no-cuda",
-]
+LEARN = (
+    "--env-id Pendulum-v1 --hidden-size 64 --batch-size 128 --learning-starts 500 "
+    "--total-timesteps 4000 --eval-every 500 --eval-episodes 3 --no-progress-bar "
+    "--no-cuda"
+).split()
 
 
 def test_learns_pendulum(in_tmp):

@@ -21,30 +21,17 @@ from conftest import (
     offline_wandb_log,
     read_scalars,
     reference_gae,
+    scale_advantages,
 )
 from torch.distributions import Normal, kl_divergence
 from torch.nn.utils import parameters_to_vector
 
 import trpo_continuous as trpo
 
-TINY = [
-    "--num-steps",
-    "256",
-    "--minibatch-size",
-    "64",
-    "--total-timesteps",
-    "512",
-    "--vf-epochs",
-    "2",
-    "--eval-episodes",
-    "1",
-    "--eval-every",
-    "256",
-    "--hidden-size",
-    "16",
-    "--no-progress-bar",
-    "--no-cuda",
-]
+TINY = (
+    "--num-steps 256 --minibatch-size 64 --total-timesteps 512 --vf-epochs 2 "
+    "--eval-episodes 1 --eval-every 256 --hidden-size 16 --no-progress-bar --no-cuda"
+).split()
 LOSS_KEYS = {
     "losses/kl",
     "losses/surrogate_improvement",
@@ -357,16 +344,7 @@ def test_paper_config_sets_the_pr_and_launcher_values_and_explicit_flags_overrid
     assert pick(trpo.parse_args(["--config", "paper"])) == PAPER
     assert trpo.parse_args([]) == trpo.Args()  # the zoo defaults stay the defaults
     overrides = dict(num_steps=320, line_search_shrink=0.8, kl_early_stop=False, anneal_lr=False, num_envs=2)
-    flags = [
-        "--num-steps",
-        "320",
-        "--line-search-shrink",
-        "0.8",
-        "--no-kl-early-stop",
-        "--no-anneal-lr",
-        "--num-envs",
-        "2",
-    ]
+    flags = ("--num-steps 320 --line-search-shrink 0.8 --no-kl-early-stop --no-anneal-lr --num-envs 2").split()
     for argv in (["--config", "paper", *flags], [*flags, "--config", "paper"]):  # wherever --config stands
         assert pick(trpo.parse_args(argv)) == PAPER | overrides
     assert trpo.parse_args(["--config", "zoo", "--cg-iters", "10"]) == trpo.Args(cg_iters=10)
@@ -531,27 +509,12 @@ def test_learns_inverted_pendulum(in_tmp, monkeypatch, sign):
     natural step, points the other way, and the line search keeps the steps that lower the true surrogate (the same
     run as negating surrogate(), which is linear in the advantages). It must stay far below, which shows that 900
     tells learning from not learning. Sign +1 goes through the same wrapper, bit for bit the unpatched run."""
-    step = trpo.trpo_step
-
-    def signed_step(actor, obs, u, oldlogp, advantages, *trust_region):
-        return step(actor, obs, u, oldlogp, sign * advantages, *trust_region)
-
-    monkeypatch.setattr(trpo, "trpo_step", signed_step)
+    scale_advantages(monkeypatch, trpo, "trpo_step", sign)
     out = trpo.main(
-        [
-            "--env-id",
-            "InvertedPendulum-v5",
-            "--num-steps",
-            "1024",
-            "--total-timesteps",
-            "16384",
-            "--eval-every",
-            "2048",
-            "--eval-episodes",
-            "5",
-            "--no-progress-bar",
-            "--no-cuda",
-        ]
+        (
+            "--env-id InvertedPendulum-v5 --num-steps 1024 --total-timesteps 16384 --eval-every 2048 "
+            "--eval-episodes 5 --no-progress-bar --no-cuda"
+        ).split()
     )
     best = max(ret for _, ret in out.eval_history)
     # seen, evals at 2048 ... 16384: sign +1: 67.8, 70.6, 168.2, 136.0, 192.2, 1000, 1000, 1000; sign -1: 6.2, 3.8,
