@@ -10,18 +10,7 @@ import numpy as np
 import pytest
 from conftest import BENCH, PY, ROOT, bench, commands, fake_env, read_records, read_scalars
 
-TINY = [
-    "--algos",
-    "ppo trpo",
-    "--envs",
-    "InvertedPendulum-v5",
-    "--seeds",
-    "1-2",
-    "--workers",
-    "2",
-    "--total-timesteps",
-    "256",
-]
+TINY = ["--algos", "ppo trpo", *"--envs InvertedPendulum-v5 --seeds 1-2 --workers 2 --total-timesteps 256".split()]
 TINY_FLAGS = ["--num-steps", "128", "--eval-every", "128", "--eval-episodes", "1"]  # passed to every run, after --
 
 
@@ -316,25 +305,11 @@ def test_plot_results_reads_the_sweep(tiny_sweep, tmp_path):
 
 def test_a_failed_run_is_reported_and_the_others_finish(tmp_path):
     args = [
-        "--algos",
-        "trpo",
-        "--envs",
+        *"--algos trpo --envs".split(),
         "NoSuchEnv-v5 InvertedPendulum-v5",
-        "--seeds",
-        "1",
-        "--workers",
-        "1",
-        "--total-timesteps",
-        "256",
-        "--out",
+        *"--seeds 1 --workers 1 --total-timesteps 256 --out".split(),
         str(tmp_path),
-        "--",
-        "--num-steps",
-        "128",
-        "--eval-every",
-        "128",
-        "--eval-episodes",
-        "1",
+        *"-- --num-steps 128 --eval-every 128 --eval-episodes 1".split(),
     ]
     res = bench(*args)
     assert res.returncode == 1
@@ -356,13 +331,7 @@ def test_runs_in_parallel_up_to_the_worker_limit_with_one_thread_and_flags_intac
             BENCH,
             "--algos",
             "ppo trpo",
-            "--envs",
-            "Hopper-v5",
-            "--seeds",
-            "1-3",
-            "--workers",
-            "2",
-            "--out",
+            *"--envs Hopper-v5 --seeds 1-3 --workers 2 --out".split(),
             str(out),
             "--",
             "--wandb-entity",
@@ -411,19 +380,7 @@ def test_a_retry_removes_only_its_own_partial_folder(tmp_path, fake_python):
 def test_ctrl_c_stops_every_run_of_the_sweep(tmp_path, fake_python):
     fake, records = fake_python
     proc = subprocess.Popen(
-        [
-            BENCH,
-            "--algos",
-            "ppo",
-            "--envs",
-            "Hopper-v5",
-            "--seeds",
-            "1-4",
-            "--workers",
-            "2",
-            "--out",
-            str(tmp_path / "sweep"),
-        ],
+        [BENCH, *"--algos ppo --envs Hopper-v5 --seeds 1-4 --workers 2 --out".split(), str(tmp_path / "sweep")],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -453,15 +410,7 @@ def test_a_killed_sweep_resumes_where_it_stopped(tmp_path):
     args = [
         "--algos",
         "trpo ppo",
-        "--envs",
-        "InvertedPendulum-v5",
-        "--seeds",
-        "97",
-        "--workers",
-        "1",
-        "--total-timesteps",
-        "256",
-        "--out",
+        *"--envs InvertedPendulum-v5 --seeds 97 --workers 1 --total-timesteps 256 --out".split(),
         str(tmp_path),
     ]
     tail = ["--", "--num-steps", "128", "--eval-every", "128", "--eval-episodes", "1"]

@@ -620,21 +620,9 @@ def submit(env, *args):
 def test_a_sweep_runs_as_a_job_array_on_a_real_slurm(slurm, tmp_path):
     out = tmp_path / "sweep"
     options = [
-        "--algos",
-        "ppo_plus",
-        "--seeds",
-        "1-2",
-        "--total-timesteps",
-        "400",
-        "--out",
+        *"--algos ppo_plus --seeds 1-2 --total-timesteps 400 --out".split(),
         str(out),
-        "--slurm",
-        "--time",
-        "00:10:00",
-        "--mem",
-        "100",
-        "--workers",
-        "2",
+        *"--slurm --time 00:10:00 --mem 100 --workers 2".split(),
     ]
     flags = "-- --num-steps 200 --minibatch-size 100 --buffer-size 400 --eval-every 200 --eval-episodes 1".split()
     sweep = [*options, *flags]

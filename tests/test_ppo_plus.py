@@ -349,6 +349,11 @@ def test_every_ablation_runs_and_logs(in_tmp, monkeypatch, env_id, name):
     assert [s for s, _ in scalars["losses/qf_loss"]] == [200, 400, 600]
     assert all(math.isfinite(v) for tag in LOSS_KEYS for _, v in scalars[tag])
     alphas = [v for _, v in scalars["losses/alpha"]]
+    # timed() sums each phase over the update's epochs: the per-step time is the phase's over its steps
+    (critic_s, minibatches, step_ms) = (
+        scalars[k][-1][1] for k in ("time/critic_s", "charts/critic_minibatches", "time/critic_step_ms")
+    )
+    assert step_ms == pytest.approx(1000 * critic_s / (2 * minibatches), rel=1e-4) and critic_s > 0
     # the flag changes what it names
     ln_layers = [m for m in [*out.actor.modules(), *out.critics.modules()] if isinstance(m, ppo.BatchedLayerNorm)]
     assert len(ln_layers) == (0 if name == "no-layer-norm" else 4)
@@ -384,6 +389,20 @@ def test_unbounded_actor_is_a_plain_gaussian_clipped_only_into_the_env():
 def test_fixed_alpha_stays_fixed(in_tmp):
     out = run("--alpha", "0.2")
     assert [round(v, 6) for _, v in read_scalars(out.run_dir)["losses/alpha"]] == [0.2, 0.2]
+
+
+@pytest.mark.parametrize("flags, kind", [([], "tuned"), (["--alpha", "0.2"], "fixed"), (["--no-entropy"], "zero")])
+def test_the_checkpoint_stores_the_log_alpha_the_run_used(in_tmp, flags, kind):
+    """Tuned, fixed or zero: the saved log alpha is the one in effect (-inf for --no-entropy, never 0 = alpha 1), and
+    only the tuned kind has a temperature optimiser."""
+    out = run("--save-model", *flags)
+    saved = torch.load(f"{out.run_dir}/ppo_plus_continuous.cleanrl_model", weights_only=False)["log_alpha"]
+    last_logged = read_scalars(out.run_dir)["losses/alpha"][-1][1]
+    assert saved.exp().item() == pytest.approx(last_logged, rel=1e-6, abs=0)
+    assert out.log_alpha.requires_grad == (kind == "tuned")
+    expected = {"tuned": lambda v: 0 < v < 1, "fixed": lambda v: v == pytest.approx(0.2), "zero": lambda v: v == 0}
+    assert expected[kind](saved.exp().item()), saved
+    assert (saved.item() == -math.inf) == (kind == "zero")
 
 
 # ---------------------------------------------------------------- 6. learning

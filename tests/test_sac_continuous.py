@@ -351,6 +351,14 @@ def test_saved_model_reproduces_the_deterministic_eval_return(in_tmp):
     assert torch.equal(agent.log_alpha, out.agent.log_alpha) and torch.equal(agent.alpha, out.agent.alpha)
 
 
+def test_a_fixed_alpha_checkpoint_has_no_log_alpha_and_reloads_its_alpha(in_tmp):
+    out = run("--save-model", "--no-autotune", "--alpha", "0.1")
+    path = f"{out.run_dir}/sac_continuous.cleanrl_model"
+    assert "log_alpha" not in torch.load(path, weights_only=False) and out.agent.log_alpha is None
+    agent, _ = sac.load_checkpoint(path, "cpu")
+    assert agent.log_alpha is None and agent.alpha.item() == pytest.approx(0.1) and agent.a_optimizer is None
+
+
 def test_missing_checkpoint_is_one_error_line():
     with pytest.raises(SystemExit, match="^error: cannot load --eval-checkpoint"):
         sac.main(["--eval-checkpoint", "/nonexistent/model.cleanrl_model", "--no-cuda"])
