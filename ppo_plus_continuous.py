@@ -702,10 +702,12 @@ def set_vector_env_state(envs: gym.vector.SyncVectorEnv, state: dict) -> np.ndar
 
 
 def agent_state(agent: SimpleNamespace) -> dict:
-    """Every network, optimiser and tensor of build()'s agent (None stays None)."""
+    """The state of every network, optimiser, normaliser and tensor of build()'s agent; the rest (None, numbers
+    and lists of parameters) is rebuilt by build() from the args."""
     return {
-        k: v.state_dict() if hasattr(v, "state_dict") else v.detach().clone() if torch.is_tensor(v) else v
+        k: v.state_dict() if hasattr(v, "state_dict") else v.detach().clone()
         for k, v in vars(agent).items()
+        if hasattr(v, "state_dict") or torch.is_tensor(v)
     }
 
 
