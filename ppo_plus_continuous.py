@@ -828,8 +828,8 @@ def train(args: Args, device, resume=None, stop=None):
     if args.track:
         import wandb
 
-        wandb_id = wandb_id or wandb.util.generate_id()
-        wandb.init(
+        # a fresh run's id is made by wandb (wandb.util.generate_id is gone from wandb 0.31); the checkpoint keeps it
+        wandb_id = wandb.init(
             project=args.wandb_project_name,
             entity=args.wandb_entity,
             sync_tensorboard=True,
@@ -838,7 +838,7 @@ def train(args: Args, device, resume=None, stop=None):
             save_code=True,
             id=wandb_id,
             resume="allow",
-        )
+        ).id
     # on resume, the events the stopped run logged after its checkpoint are dropped: no step appears twice
     writer = SummaryWriter(run_dir, purge_step=global_step + 1 if ckpt else None)
     if not ckpt:

@@ -4,6 +4,10 @@ and DM-Control, learning, determinism, bad input and save/load. Numbers in comme
 where it is."""
 
 import math
+import re
+import signal
+from dataclasses import asdict
+from pathlib import Path
 from types import SimpleNamespace
 
 import gymnasium as gym
@@ -155,6 +159,28 @@ def test_obs_normaliser_normalises_clips_and_is_the_identity_when_disabled():
     assert out.dtype == np.float32 and out[0, 0] == pytest.approx(0.0, abs=1e-3) and out[0, 1] == 10.0
     off = ppo.Normalizer(2, 1, 0.99, norm_obs=False)
     assert np.array_equal(off.observation(data, update=True), data) and off.obs_rms.count == pytest.approx(1e-4)
+
+
+def test_normaliser_state_is_tensors_and_numbers_and_goes_on_exactly_after_a_weights_only_reload(tmp_path):
+    """state_dict() holds float64 tensors and Python floats only (a weights_only load takes them), and a normaliser
+    loaded from it normalises observations and scales rewards as the original goes on doing, bit for bit: the
+    statistics and each env's discounted return (mid-episode here) are all of its state."""
+    rng = np.random.default_rng(0)
+    norm = ppo.Normalizer(3, 2, 0.99)
+    for _ in range(5):
+        norm.observation(rng.normal(size=(2, 3)), update=True)
+        norm.reward(rng.normal(size=2), np.array([False, False]))
+    state = norm.state_dict()
+    assert all(isinstance(v, float) if k.endswith("_count") else v.dtype == torch.float64 for k, v in state.items())
+    assert state["returns"].shape == (2,) and state["returns"].abs().min() > 0  # episodes in progress
+    torch.save(state, tmp_path / "norm.pt")
+    restored = ppo.Normalizer(3, 2, 0.99)
+    restored.load_state_dict(torch.load(tmp_path / "norm.pt", weights_only=True))
+    for _ in range(5):
+        obs, reward, dones = rng.normal(size=(2, 3)), rng.normal(size=2), rng.random(2) < 0.3
+        assert np.array_equal(norm.observation(obs, update=True), restored.observation(obs, update=True))
+        assert np.array_equal(norm.reward(reward, dones), restored.reward(reward, dones))
+    assert np.array_equal(norm.returns, restored.returns) and norm.obs_rms.count == restored.obs_rms.count
 
 
 def test_reward_normaliser_scales_by_the_std_of_the_discounted_return_restarted_at_episode_end():
@@ -478,7 +504,7 @@ def test_saved_model_restores_the_normaliser_and_reproduces_the_deterministic_ev
     restored = reloaded.normalizer.state_dict()
     assert restored["obs_rms_count"] == saved["obs_rms_count"] > 400  # the training statistics (401 observations)
     assert all(np.array_equal(restored[k], v) for k, v in saved.items()) and len(restored) == len(saved) == 7
-    assert torch.load(path, weights_only=False)["eval_return"] == pytest.approx(np.mean(out.eval_returns))
+    assert torch.load(path, weights_only=True)["eval_return"] == pytest.approx(np.mean(out.eval_returns))
     # without the statistics the same weights act differently: the normaliser is part of the model
     agent, saved_args, _ = ppo.load_checkpoint(path, "cpu")
     fresh = ppo.evaluate(agent.actor, ppo.Normalizer(11, 1, 0.99), ppo.make_env(saved_args.env_id), 3, 7)
@@ -495,3 +521,80 @@ def test_capture_video_writes_one_mp4_per_evaluation(in_tmp):
 def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
     log = offline_wandb_log(run, in_tmp, "--env-id", "InvertedPendulum-v5")
     assert b"eval/episodic_return" in log and b"losses/clipfrac" in log
+
+
+# ---------------------------------------------------------------- 10. --resume: the preset, the normaliser, the lr
+def stopped_after_one_update(*flags) -> str:
+    """A TINY run stopped as by SIGTERM at its first update boundary -> its run folder, holding the checkpoint."""
+    args = ppo.parse_args([*TINY, "--minibatch-size", "50", *flags])
+    ppo.check_args(args)
+    with pytest.raises(SystemExit) as stopped:
+        ppo.train(args, torch.device("cpu"), None, {"signal": signal.SIGTERM})
+    assert stopped.value.code == 143
+    (run_dir,) = Path("runs").iterdir()
+    assert (run_dir / ppo.CHECKPOINT).exists()
+    return str(run_dir)
+
+
+def test_resume_takes_the_stored_preset_args_and_refuses_a_flag_that_differs(in_tmp):
+    """The stored args are the ones parse_args made (--config ours, its layer norm, the derived minibatch count):
+    a resumed run gets exactly them, whatever parse_args would make of its command line; an explicit flag equal to
+    the stored value passes, one that differs (the preset itself included) is refused."""
+    run_dir = stopped_after_one_update("--config", "ours", "--hidden-size", "16", "--update-epochs", "2")
+    stored = ppo.load_torch_file(f"{run_dir}/checkpoint.pt", "--resume")["args"]
+    assert (stored["config"], stored["layer_norm"], stored["num_minibatches"], stored["hidden_size"]) == (
+        "ours",
+        True,
+        4,
+        16,
+    )
+    for same in ([], ["--layer-norm", "--num-minibatches", "4"], ["--config", "ours", "--hidden-size", "16"]):
+        args, *_ = ppo.load_resume(run_dir, ["--resume", run_dir, *same])
+        assert {k: v for k, v in asdict(args).items() if k not in ppo.RESUME_MAY_CHANGE} == {
+            k: v for k, v in stored.items() if k not in ppo.RESUME_MAY_CHANGE
+        }
+    for differs, message in (
+        (["--config", "cleanrl"], "--config cleanrl (the run's: ours)"),
+        (["--no-layer-norm"], "--layer-norm False (the run's: True)"),
+        (["--num-minibatches", "8"], "--num-minibatches 8 (the run's: 4)"),
+    ):
+        with pytest.raises(SystemExit, match=re.escape(message)):
+            ppo.main(["--resume", run_dir, *differs])
+
+
+def test_resume_goes_on_with_the_normaliser_and_the_annealed_learning_rate(in_tmp):
+    """Stopped after update 1 of 2 and resumed: update 2 anneals from where the run was (lr 1.5e-4, not 3e-4), and
+    the normaliser holds every observation and return of both updates (the reset and 400 steps), not 200."""
+    run_dir = stopped_after_one_update()
+    out = ppo.main(["--resume", run_dir])
+    assert out.run_dir == run_dir and out.global_step == 400
+    lrs = read_scalars(run_dir)["charts/learning_rate"]
+    assert [s for s, _ in lrs] == [200, 400] and [v for _, v in lrs] == pytest.approx([3e-4, 1.5e-4])
+    assert out.normalizer.obs_rms.count == pytest.approx(1e-4 + 401, abs=1e-9)
+    assert out.normalizer.ret_rms.count == pytest.approx(1e-4 + 400, abs=1e-9)
+
+
+def test_resume_of_a_dm_control_run_resets_the_envs_and_normalises_the_reset_observation(in_tmp, monkeypatch, capsys):
+    """DM-Control envs cannot be restored exactly: they are reset, and the first observation the resumed run acts
+    from is the reset one normalised (it joins the statistics, as a fresh start's does), with no discounted return
+    carried over from the dropped episode."""
+    run_dir = stopped_after_one_update("--env-id", "dm_control/cartpole-swingup-v0")
+    resets, seen = [], []
+    reset, collect = gym.vector.SyncVectorEnv.reset, ppo.collect_rollout
+
+    def spy_reset(self, **kw):
+        resets.append(reset(self, **kw))
+        return resets[-1]
+
+    def spy_collect(envs, actor, norm, obs, *a):  # the statistics as they are after the reset observation joined
+        seen.append((obs, norm.observation(resets[-1][0], update=False), resets[-1][0], norm.returns.copy()))
+        return collect(envs, actor, norm, obs, *a)
+
+    monkeypatch.setattr(gym.vector.SyncVectorEnv, "reset", spy_reset)
+    monkeypatch.setattr(ppo, "collect_rollout", spy_collect)
+    out = ppo.main(["--resume", run_dir])
+    assert "episodes in progress are dropped" in capsys.readouterr().out
+    (obs, normalised, raw, returns), *_ = seen
+    assert len(resets) == 2  # the fresh build's seeded reset, then the resume's
+    assert np.array_equal(obs, normalised) and not np.allclose(obs, raw) and returns.tolist() == [0.0]
+    assert out.normalizer.obs_rms.count == pytest.approx(1e-4 + 402, abs=1e-9)  # two resets and 400 steps
