@@ -848,6 +848,7 @@ def train(args: Args, device, resume=None, stop=None):
 
     def write_checkpoint():
         start = time.perf_counter()
+        writer.flush()  # the events up to this step are on disk before the checkpoint that purges the later ones
         save_atomic(
             {
                 "script": SCRIPT,

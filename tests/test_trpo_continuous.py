@@ -1,11 +1,15 @@
 """Tests of trpo_continuous.py: conjugate gradient, the Fisher-vector product against explicit matrices, one
 trust-region step (KL bound, improvement, rejection), GAE and the data path (no reset transitions, truncations
 bootstrap from the true final observation), the normaliser, runs on MuJoCo and DM-Control, --config paper
-(CleanRL PR 435's loop), learning, determinism, bad input and save/load. Numbers in comments say why a threshold
-is where it is."""
+(CleanRL PR 435's loop), learning, determinism, bad input, save/load and what a checkpoint holds of TRPO's own (the
+normaliser, the presets of --config, the rejected-updates count; the shared resume tests are in test_checkpoint.py).
+Numbers in comments say why a threshold is where it is."""
 
 import copy
 import math
+import os
+import signal
+from dataclasses import replace
 from types import SimpleNamespace
 
 import gymnasium as gym
@@ -557,8 +561,9 @@ def test_bad_input_gives_one_clear_error_line(flags, message):
 def test_saved_model_reproduces_the_deterministic_eval_return_with_frozen_normaliser(in_tmp):
     out = run("--save-model", "--eval-episodes", "3", "--seed", "7")
     path = f"{out.run_dir}/trpo_continuous.cleanrl_model"
-    saved = torch.load(path, weights_only=False)
+    saved = torch.load(path, weights_only=True)  # tensors and plain data only: no numpy arrays or scalars
     assert saved["eval_return"] == pytest.approx(np.mean(out.eval_returns))
+    assert all(torch.is_tensor(v) or type(v) is float for v in saved["normalizer"].values())
     assert all(np.array_equal(saved["normalizer"][k], v) for k, v in out.normalizer.state_dict().items())
     reloaded = trpo.main(["--eval-checkpoint", path, "--eval-episodes", "3", "--seed", "7", "--no-cuda"])
     assert reloaded.eval_returns == out.eval_returns
@@ -577,3 +582,122 @@ def test_capture_video_writes_one_mp4_per_evaluation(in_tmp):
 def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
     log = offline_wandb_log(run, in_tmp)
     assert b"eval/episodic_return" in log and b"losses/surrogate_improvement" in log
+
+
+# ---------------------------------------------------------------- 9. checkpoints: what is TRPO's own
+def test_normalizer_state_is_plain_data_that_loads_weights_only_and_goes_on_bit_for_bit(tmp_path):
+    rng = np.random.default_rng(1)
+
+    def feed(norm, steps):
+        outs = []
+        for _ in range(steps):
+            x, r, d = rng.normal(3.0, 2.0, size=(2, 3)), rng.normal(size=2), rng.random(2) < 0.3
+            outs.append((norm.observation(x, update=True), norm.reward(r, d)))
+        return outs
+
+    norm = trpo.Normalizer(3, 2, gamma=0.9)
+    feed(norm, 7)
+    assert norm.returns.any()  # a discounted return in progress, which the state must carry
+    state = norm.state_dict()
+    assert {k for k, v in state.items() if type(v) is float} == {"obs_rms_count", "ret_rms_count"}
+    assert all(v.dtype == torch.float64 for k, v in state.items() if not k.endswith("count"))
+    torch.save(state, tmp_path / "normalizer.pt")
+    restored = trpo.Normalizer(3, 2, gamma=0.9)
+    restored.load_state_dict(torch.load(tmp_path / "normalizer.pt", weights_only=True))
+    before = copy.deepcopy(state)
+    rng_state = rng.bit_generator.state
+    ours = feed(norm, 5)
+    rng.bit_generator.state = rng_state
+    theirs = feed(restored, 5)
+    assert all(np.array_equal(a, b) for pair in zip(ours, theirs) for a, b in zip(*pair))
+    assert all(torch.equal(torch.as_tensor(before[k]), torch.as_tensor(v)) for k, v in state.items())  # copies
+
+
+def stop_after_first_update(monkeypatch):
+    """The first evaluation sends SIGTERM to this process: main()'s handler stops the run at that update's end."""
+    real = trpo.evaluate
+
+    def evaluate(*a):
+        if not evaluate.sent:
+            evaluate.sent = True
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(*a)
+
+    evaluate.sent = False
+    monkeypatch.setattr(trpo, "evaluate", evaluate)
+
+
+def timing(tag):
+    return tag.startswith("time/") or tag.startswith("charts/SPS")
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--config", "paper", "--num-steps", "320", "--minibatch-size", "160", "--vf-epochs", "2"],
+        [*TINY, "--target-kl", "1e-30"],
+    ],
+    ids=["paper_preset_annealed_lr", "rejected_updates_count"],
+)
+def test_a_resumed_run_keeps_the_preset_the_annealed_lr_and_the_rejected_count(in_tmp, monkeypatch, flags):
+    num_steps = int(flags[flags.index("--num-steps") + 1])  # 3 updates, an evaluation after each
+    flags = [*flags, "--total-timesteps", str(3 * num_steps), "--eval-every", str(num_steps)]
+    flags += ["--eval-episodes", "1", "--no-progress-bar", "--no-cuda"]
+    (in_tmp / "full").mkdir()
+    monkeypatch.chdir(in_tmp / "full")
+    full = read_scalars(trpo.main(flags).run_dir)
+
+    (in_tmp / "stopped").mkdir()
+    monkeypatch.chdir(in_tmp / "stopped")
+    with monkeypatch.context() as m:
+        stop_after_first_update(m)
+        with pytest.raises(SystemExit) as stopped:
+            trpo.main(flags)
+    assert stopped.value.code == 128 + signal.SIGTERM
+    (run_dir,) = (in_tmp / "stopped" / "runs").iterdir()
+    stored, _, _ = trpo.load_resume(str(run_dir), ["--resume", str(run_dir)])
+    assert stored == replace(trpo.parse_args(flags), resume=str(run_dir))  # the preset as the run had it
+    # a flag the run had, given again, is accepted; a differing one (--config itself included) is one error
+    trpo.load_resume(str(run_dir), ["--resume", str(run_dir), *flags[:2]])
+    other = ["--config", "zoo"] if "paper" in flags else ["--config", "paper"]
+    with pytest.raises(
+        SystemExit, match=r"^error: --resume continues a run with its own flags; these differ: --config"
+    ):
+        trpo.load_resume(str(run_dir), ["--resume", str(run_dir), *other])
+    with pytest.raises(SystemExit, match=r"--num-steps 640 \(the run's: \d+\)"):
+        trpo.load_resume(str(run_dir), ["--resume", str(run_dir), "--num-steps", "640"])
+    resumed = read_scalars(trpo.main(["--resume", str(run_dir)]).run_dir)
+
+    assert {k: v for k, v in resumed.items() if not timing(k)} == {k: v for k, v in full.items() if not timing(k)}
+    if "paper" in flags:  # 3e-4 annealed over 3 updates: the resumed updates go on with 2e-4 and 1e-4
+        assert [v for _, v in resumed["charts/learning_rate"]] == pytest.approx([3e-4, 2e-4, 1e-4])
+    else:  # every step rejected: the count goes on from the checkpoint's
+        assert [v for _, v in resumed["losses/rejected_updates"]] == [1.0, 2.0, 3.0]
+
+
+def test_dm_control_resume_resets_the_envs_through_the_normaliser(in_tmp, monkeypatch, capsys):
+    # DM-Control's physics is not restored: the envs are reset, the reset observation goes into the running
+    # statistics (as every reset does) and is normalised before the policy sees it; the returns in progress end
+    flags = [*TINY, "--env-id", "dm_control/cartpole-balance-v0", "--total-timesteps", "768"]
+    with monkeypatch.context() as m:
+        stop_after_first_update(m)
+        with pytest.raises(SystemExit):
+            trpo.main(flags)
+    (run_dir,) = (in_tmp / "runs").iterdir()
+    saved = torch.load(run_dir / trpo.CHECKPOINT, weights_only=True)["agent"]["normalizer"]
+    assert saved["returns"].abs().sum() > 0  # cartpole's episodes last 1000 steps: returns were in progress
+    seen = []
+    real_collect = trpo.collect_rollout
+
+    def collect(envs, actor, normalizer, next_obs, *rest):
+        seen.append((normalizer.obs_rms.count, normalizer.returns.copy(), next_obs.copy()))
+        return real_collect(envs, actor, normalizer, next_obs, *rest)
+
+    monkeypatch.setattr(trpo, "collect_rollout", collect)
+    capsys.readouterr()
+    out = trpo.main(["--resume", str(run_dir)])
+    assert "these envs cannot be restored exactly" in capsys.readouterr().out
+    count, returns, next_obs = seen[0]
+    assert count == saved["obs_rms_count"] + 2 and not returns.any()  # two reset observations, no return going on
+    assert next_obs.dtype == np.float32 and np.abs(next_obs).max() <= 10.0
+    assert out.global_step == 768 and [s for s, _ in read_scalars(out.run_dir)["losses/kl"]] == [256, 512, 768]
