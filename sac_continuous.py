@@ -4,10 +4,13 @@
 # CleanRL-style single file: it imports nothing from the other scripts. Usage, flags and what is logged: README.md.
 import math
 import os
+import pickle
 import random
+import signal
+import sys
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 from types import SimpleNamespace
 from typing import Optional
 
@@ -50,6 +53,10 @@ class Args:
     """path of a saved model: evaluate it deterministically for --eval-episodes episodes and exit"""
     progress_bar: bool = True
     """whether to show a progress bar with step, SPS and the last return; without it, one line per evaluation"""
+    checkpoint_every: int = 100000
+    """write `runs/{run_name}/checkpoint.pt` every this many env steps, at an update boundary (0: only when stopped)"""
+    resume: Optional[str] = None
+    """a checkpoint, or a run folder holding one: go on with that run where it stopped, with its own flags"""
 
     # Algorithm specific arguments (defaults: CleanRL's sac_continuous_action.py)
     env_id: str = "Hopper-v5"
@@ -121,6 +128,7 @@ def check_args(args: Args) -> None:
             args.eval_every < 1 or args.eval_episodes < 1 or args.log_every < 1,
             "--eval-every, --eval-episodes and --log-every must be positive",
         ),
+        (args.checkpoint_every < 0, "--checkpoint-every must be non-negative (0: no periodic checkpoints)"),
     ]
     for failed, message in problems:
         if failed:
@@ -288,8 +296,10 @@ class ReplayBuffer:
     def __len__(self):
         return self.size
 
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations")
+
     def fields(self):
-        return self.obs, self.actions, self.rewards, self.next_obs, self.terminations
+        return tuple(getattr(self, name) for name in self.FIELDS)
 
     def add(self, obs, actions, rewards, next_obs, terminations):
         """One row per env; numpy arrays or tensors."""
@@ -308,6 +318,15 @@ class ReplayBuffer:
         """Uniform with replacement, as CleanRL's buffer: (obs, actions, rewards, next_obs, terminations)."""
         idx = torch.randint(0, self.size, (batch_size,), device=self.obs.device)
         return tuple(store[idx] for store in self.fields())
+
+    def state_dict(self) -> dict:
+        """The memory up to its fill level (clones: a slice would save the whole capacity's storage)."""
+        return {"pos": self.pos, "size": self.size, **{n: getattr(self, n)[: self.size].clone() for n in self.FIELDS}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.pos, self.size = state["pos"], state["size"]
+        for name in self.FIELDS:
+            getattr(self, name)[: self.size] = state[name]
 
 
 def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> SimpleNamespace:
@@ -434,13 +453,11 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
 
 def load_checkpoint(path: str, device):
     """Rebuilds the agent from a --save-model file; returns it with the training args."""
+    ckpt = load_torch_file(path, "--eval-checkpoint", device)
     try:
-        ckpt = torch.load(path, map_location=device, weights_only=False)
         saved = Args(**ckpt["args"])
-    except Exception as e:  # no such file, not a torch file, or another script's checkpoint
-        raise SystemExit(
-            f"error: cannot load --eval-checkpoint {path!r} as a sac_continuous.py --save-model file: {e!r}"
-        )
+    except Exception as e:  # another script's checkpoint
+        raise SystemExit(f"error: cannot load --eval-checkpoint {path!r} as a {SCRIPT} --save-model file: {e!r}")
     env = make_env(saved.env_id)
     agent = build(saved, env.observation_space.shape[0], env.action_space, device)
     env.close()
@@ -451,6 +468,240 @@ def load_checkpoint(path: str, device):
             agent.log_alpha.copy_(ckpt["log_alpha"])
         agent.alpha = agent.log_alpha.detach().exp()
     return agent, saved
+
+
+# ---------------------------------------------------------------- checkpoints: a stopped run goes on exactly
+CHECKPOINT = "checkpoint.pt"
+SCRIPT = os.path.basename(__file__)  # a checkpoint names the script that wrote it
+# flags a resumed run may change: none of them touches the mathematics or the run's outputs
+RESUME_MAY_CHANGE = ("resume", "progress_bar", "checkpoint_every", "track", "wandb_project_name", "wandb_entity")
+# what a MuJoCo env reads of the previous step before it steps (Ant's and Humanoid's xpos and xipos, for their
+# velocities): after mj_setState and mj_forward these would hold the restored step's kinematics, not the last one's
+MUJOCO_DERIVED = (
+    "xpos",
+    "xquat",
+    "xmat",
+    "xipos",
+    "ximat",
+    "subtree_com",
+    "cinert",
+    "cvel",
+    "cacc",
+    "cfrc_int",
+    "cfrc_ext",
+)
+
+
+def load_torch_file(path: str, what: str, device="cpu") -> dict:
+    """torch.load with weights_only=True: tensors, numbers, strings and plain containers only, so a file that
+    carries code is refused and its code never runs. Any failure is one error line."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as e:  # it names what it refused: "... GLOBAL posix.system ..."
+        refused = next((line.strip() for line in str(e).splitlines() if "GLOBAL" in line), None)
+        if refused:
+            raise SystemExit(f"error: refusing {what} {path!r}: it holds more than tensors and plain data ({refused})")
+        raise SystemExit(f"error: cannot load {what} {path!r}: it is not a torch file, or it is torn")
+    except Exception as e:  # no such file, or a torn one
+        raise SystemExit(f"error: cannot load {what} {path!r}: {type(e).__name__}: {str(e).split('. ')[0]}")
+
+
+def save_atomic(obj: dict, path: str) -> None:
+    """Writes a temporary file, flushes and fsyncs it, then renames it over path: a kill at any moment leaves the
+    old file or the new one, never a torn one."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(os.path.dirname(path) or ".", os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # the rename itself survives a crash of the machine
+    finally:
+        os.close(dir_fd)
+
+
+def numpy_rng_state(rng) -> dict:
+    """A NumPy Generator's or RandomState's state as plain data (MT19937's key array as a list)."""
+    state = rng.bit_generator.state if isinstance(rng, np.random.Generator) else rng.get_state(legacy=False)
+    if "key" in state["state"]:
+        state = {**state, "state": {**state["state"], "key": state["state"]["key"].tolist()}}
+    return state
+
+
+def set_numpy_rng_state(rng, state: dict) -> None:
+    if "key" in state["state"]:
+        state = {**state, "state": {**state["state"], "key": np.array(state["state"]["key"], dtype=np.uint32)}}
+    if isinstance(rng, np.random.Generator):
+        rng.bit_generator.state = state
+    else:
+        rng.set_state(state)
+
+
+def rng_states() -> dict:
+    """Python's, NumPy's and torch's global RNG states as plain data."""
+    return {
+        "python": random.getstate(),
+        "numpy": numpy_rng_state(np.random.mtrand._rand),  # the RandomState behind np.random.*
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+
+
+def set_rng_states(state: dict) -> None:
+    random.setstate(state["python"])
+    set_numpy_rng_state(np.random.mtrand._rand, state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def wrapper_chain(env: gym.Env):
+    while isinstance(env, gym.Wrapper):
+        yield env
+        env = env.env
+    yield env
+
+
+def env_state(env: gym.Env) -> dict:
+    """One training env as plain data: its RNG and its action space's, the TimeLimit and RecordEpisodeStatistics
+    counters and, for MuJoCo, the physics: the integration state (mj_getState) and the derived arrays above."""
+    from gymnasium.envs.mujoco import MujocoEnv
+
+    state = {
+        "np_random": numpy_rng_state(env.unwrapped.np_random),
+        "action_space": numpy_rng_state(env.action_space.np_random),
+    }
+    for w in wrapper_chain(env):
+        if isinstance(w, gym.wrappers.TimeLimit):
+            state["elapsed_steps"] = w._elapsed_steps
+        if isinstance(w, gym.wrappers.RecordEpisodeStatistics):
+            queues = (w.time_queue, w.return_queue, w.length_queue)
+            state["episode"] = (
+                int(w.episode_count),
+                float(w.episode_returns),
+                int(w.episode_lengths),
+                *([float(x) for x in queue] for queue in queues),
+            )
+    base = env.unwrapped
+    if isinstance(base, MujocoEnv):
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(base.model, spec))
+        mujoco.mj_getState(base.model, base.data, physics, spec)
+        state["mujoco"] = {
+            "integration": torch.as_tensor(physics),
+            **{k: torch.as_tensor(getattr(base.data, k).copy()) for k in MUJOCO_DERIVED},
+        }
+    return state
+
+
+def set_env_state(env: gym.Env, state: dict) -> bool:
+    """Restores env_state(); False where the env's own state cannot be restored (not MuJoCo): reset it then."""
+    set_numpy_rng_state(env.unwrapped.np_random, state["np_random"])
+    set_numpy_rng_state(env.action_space.np_random, state["action_space"])
+    for w in wrapper_chain(env):
+        if isinstance(w, gym.wrappers.TimeLimit):
+            w._elapsed_steps = state["elapsed_steps"]
+        if isinstance(w, gym.wrappers.RecordEpisodeStatistics):
+            w.episode_count, w.episode_returns, w.episode_lengths, times, returns, lengths = state["episode"]
+            for queue, values in zip((w.time_queue, w.return_queue, w.length_queue), (times, returns, lengths)):
+                queue.clear()
+                queue.extend(values)
+            w.episode_start_time = time.perf_counter()
+    if "mujoco" not in state:
+        return False
+    import mujoco
+
+    base, saved = env.unwrapped, state["mujoco"]
+    mujoco.mj_setState(base.model, base.data, saved["integration"].numpy(), mujoco.mjtState.mjSTATE_INTEGRATION)
+    mujoco.mj_forward(base.model, base.data)
+    for k in MUJOCO_DERIVED:
+        getattr(base.data, k)[...] = saved[k].numpy()
+    return True
+
+
+def vector_env_state(envs: gym.vector.SyncVectorEnv, obs: np.ndarray) -> dict:
+    return {
+        "obs": torch.as_tensor(obs),
+        "action_space": numpy_rng_state(envs.action_space.np_random),
+        "envs": [env_state(env) for env in envs.envs],
+    }
+
+
+def set_vector_env_state(envs: gym.vector.SyncVectorEnv, state: dict) -> np.ndarray:
+    """Restores vector_env_state() and returns the observation to act from. Where an env cannot be restored exactly
+    (DM-Control), all envs are reset from their restored RNGs: the episodes in progress are dropped, never stored."""
+    set_numpy_rng_state(envs.action_space.np_random, state["action_space"])
+    exact = all([set_env_state(env, s) for env, s in zip(envs.envs, state["envs"])])
+    if exact:
+        return state["obs"].numpy()
+    print("resume: these envs cannot be restored exactly (not MuJoCo): their episodes in progress are dropped")
+    obs, _ = envs.reset()
+    return obs
+
+
+def agent_state(agent: SimpleNamespace) -> dict:
+    """The state of every network, optimiser, normaliser and tensor of build()'s agent; the rest (None, numbers
+    and lists of parameters) is rebuilt by build() from the args."""
+    return {
+        k: v.state_dict() if hasattr(v, "state_dict") else v.detach().clone()
+        for k, v in vars(agent).items()
+        if hasattr(v, "state_dict") or torch.is_tensor(v)
+    }
+
+
+def set_agent_state(agent: SimpleNamespace, state: dict) -> None:
+    for k, v in vars(agent).items():
+        if hasattr(v, "load_state_dict"):
+            v.load_state_dict(state[k])
+        elif torch.is_tensor(v):
+            with torch.no_grad():
+                v.copy_(state[k])
+
+
+def load_resume(path: str, argv) -> tuple:
+    """--resume PATH (a checkpoint, or a run folder holding one) -> (the run's stored args, with only the flags of
+    RESUME_MAY_CHANGE taken from the command line; the checkpoint; its path). Any other flag given on the command
+    line that differs from the stored one, another script's checkpoint or a torn file is one error line."""
+    ckpt_path = os.path.join(path, CHECKPOINT) if os.path.isdir(path) else path
+    ckpt = load_torch_file(ckpt_path, "--resume")
+    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
+        other = ckpt.get("script", "no script") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise SystemExit(f"error: --resume {ckpt_path!r} is not a checkpoint of {SCRIPT} (it is of {other})")
+    try:
+        stored = Args(**ckpt["args"])
+    except TypeError as e:
+        raise SystemExit(f"error: --resume {ckpt_path!r} was written with other flags than this {SCRIPT} has: {e}")
+    given = tyro.cli(Args, args=argv, default=stored)  # what is not on the command line keeps the stored value
+    changed = [
+        f.name
+        for f in fields(Args)
+        if f.name not in RESUME_MAY_CHANGE and getattr(given, f.name) != getattr(stored, f.name)
+    ]
+    if changed:
+        flags = ", ".join(
+            f"--{n.replace('_', '-')} {getattr(given, n)} (the run's: {getattr(stored, n)})" for n in changed
+        )
+        raise SystemExit(f"error: --resume continues a run with its own flags; these differ: {flags}")
+    return replace(stored, **{n: getattr(given, n) for n in RESUME_MAY_CHANGE}), ckpt, ckpt_path
+
+
+@contextmanager
+def stop_signals():
+    """SIGTERM and SIGINT set stop["signal"]; the loop checkpoints and exits at its next update boundary."""
+    stop = {}
+    previous = {
+        s: signal.signal(s, lambda signum, frame: stop.setdefault("signal", signum))
+        for s in (signal.SIGTERM, signal.SIGINT)
+    }
+    try:
+        yield stop
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 # ---------------------------------------------------------------- training
@@ -465,7 +716,9 @@ def timed(timings: dict, key: str):
 
 
 def main(argv=None):
-    args = tyro.cli(Args, args=argv)
+    args, resume = tyro.cli(Args, args=argv), None
+    if args.resume:
+        args, *resume = load_resume(args.resume, argv)
     check_args(args)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -475,11 +728,21 @@ def main(argv=None):
         returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed, device)
         print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
         return SimpleNamespace(eval_returns=returns)
-    return train(args, device)
+    with stop_signals() as stop:
+        return train(args, device, resume, stop)
 
 
-def train(args: Args, device):
-    run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+def train(args: Args, device, resume=None, stop=None):
+    """Trains from scratch, or from resume = (checkpoint, its path) on; stop["signal"] (stop_signals()) ends the
+    run at the next update boundary with a checkpoint."""
+    ckpt, ckpt_path = resume or (None, None)
+    stop = {} if stop is None else stop
+    if ckpt:
+        run_name, run_dir = ckpt["run_name"], os.path.dirname(ckpt_path)
+    else:
+        run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = f"runs/{run_name}"
+        ckpt_path = f"{run_dir}/{CHECKPOINT}"
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -492,48 +755,110 @@ def train(args: Args, device):
     agent = build(args, obs_dim, envs.single_action_space, device)
     actor = agent.actor
     buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    global_step, next_eval, eval_returns, eval_history = 0, args.eval_every, [], []
+    last_return, elapsed, wandb_id = float("nan"), 0.0, None
+    # the last losses (tensors, read at log time between the delayed actor updates) and when the updates began
+    out, learn_start_at = {}, None
+    obs, _ = envs.reset(seed=args.seed)
+    if ckpt:  # everything the run had at its checkpoint; the RNGs last, after build() drew from them
+        set_agent_state(agent, ckpt["agent"])  # the temperature too: log alpha and alpha, tuned or fixed
+        buffer.load_state_dict(ckpt["buffer"])
+        obs = set_vector_env_state(envs, ckpt["envs"])
+        global_step, next_eval, eval_returns, eval_history = (
+            ckpt[k] for k in ("global_step", "next_eval", "eval_returns", "eval_history")
+        )
+        last_return, elapsed, wandb_id = ckpt["last_return"], ckpt["elapsed"], ckpt["wandb_id"]
+        out, learn_start_at = {k: v.to(device) for k, v in ckpt["out"].items()}, ckpt["learn_start"]
+        set_rng_states(ckpt["rng"])
+        print(f"resuming {run_dir} at step {global_step}", flush=True)
 
     if args.track:
         import wandb
 
-        wandb.init(
+        # a fresh run's id is made by wandb (wandb.util.generate_id is gone from wandb 0.31); the checkpoint keeps it
+        wandb_id = wandb.init(
             project=args.wandb_project_name,
             entity=args.wandb_entity,
             sync_tensorboard=True,
             config=vars(args),
             name=run_name,
             save_code=True,
+            id=wandb_id,
+            resume="allow",
+        ).id
+    # on resume, the events the stopped run logged after its checkpoint are dropped: no step appears twice
+    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if ckpt else None)
+    if not ckpt:
+        writer.add_text(
+            "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
         )
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-    )
+
+    def write_checkpoint():
+        start = time.perf_counter()
+        writer.flush()  # the events up to this step are on disk before the checkpoint that purges the later ones
+        save_atomic(
+            {
+                "script": SCRIPT,
+                "args": asdict(args),
+                "run_name": run_name,
+                "wandb_id": wandb_id,
+                "global_step": global_step,
+                "next_eval": next_eval,
+                "eval_returns": eval_returns,
+                "eval_history": eval_history,
+                "last_return": last_return,
+                "elapsed": time.time() - start_time,
+                "out": {k: v.detach().clone() for k, v in out.items()},
+                "learn_start": None if learn_start is None else (learn_start[0] - start_time, learn_start[1]),
+                "agent": agent_state(agent),
+                "buffer": buffer.state_dict(),
+                "envs": vector_env_state(envs, obs),
+                "rng": rng_states(),
+            },
+            ckpt_path,
+        )
+        size = os.path.getsize(ckpt_path) / 1e6
+        tqdm.write(
+            f"checkpoint at step {global_step}: {ckpt_path}, {size:.1f} MB in {time.perf_counter() - start:.2f} s"
+        )
+
+    def close():
+        bar.close()
+        envs.close()
+        eval_env.close()
+        writer.close()
+        if args.track:
+            wandb.finish()
 
     num_iterations = -(-args.total_timesteps // args.num_envs)
     total_steps = num_iterations * args.num_envs
-    next_eval, eval_returns, eval_history = args.eval_every, [], []
-    obs, _ = envs.reset(seed=args.seed)
-    start_time = time.time()
-    learn_start = None  # (time, step) of the first update: SPS after the random warm-up
-    bar = tqdm(total=total_steps, disable=not args.progress_bar, unit="step")
-    last_return, out, timings = float("nan"), {}, {}
+    every = args.checkpoint_every
+    next_checkpoint = (global_step // every + 1) * every if every else None
+    start_time = time.time() - elapsed
+    # (time, step) of the first update: SPS after the random warm-up (its time is kept relative to start_time)
+    learn_start = None if learn_start_at is None else (start_time + learn_start_at[0], learn_start_at[1])
+    bar = tqdm(total=total_steps, initial=global_step, disable=not args.progress_bar, unit="step")
+    timings = {}
 
-    for iteration in range(num_iterations):
-        global_step = iteration * args.num_envs  # env steps before this one (CleanRL's global_step)
+    for iteration in range(global_step // args.num_envs, num_iterations):
+        step = global_step  # env steps before this one (CleanRL's global_step): the warm-up and the updates count it
         with timed(timings, "env"):
-            if global_step < args.learning_starts:
+            if step < args.learning_starts:
                 actions = envs.action_space.sample()
             else:
                 actions = actor.act(obs)
             obs, episodes = env_step(envs, buffer, obs, actions)
+        # every event of this iteration is logged at the env steps taken so far, this one's included (as PPO+):
+        # all of them are <= the step of a checkpoint at its end, all of the next iteration's beyond it
+        global_step += args.num_envs
         for ep_return, ep_length in episodes:
             writer.add_scalar("charts/episodic_return", ep_return, global_step)
             writer.add_scalar("charts/episodic_length", ep_length, global_step)
             last_return = ep_return
 
-        if global_step > args.learning_starts:
+        if step > args.learning_starts:
             if learn_start is None:
-                learn_start = (time.time(), global_step)
+                learn_start = (time.time(), step)
             # the actor's and the temperature's last losses stay in `out` between their delayed updates
             with timed(timings, "update"):
                 out |= update(
@@ -546,16 +871,13 @@ def train(args: Args, device):
 
         # ---- logging (CleanRL keys) every --log-every steps, the only place the update's tensors are read back;
         # SPS also at the last step. time/*: the seconds spent since the last log
-        done_steps = global_step + args.num_envs
-        if iteration % args.log_every == 0 or done_steps >= total_steps:
+        if iteration % args.log_every == 0 or global_step >= total_steps:
             scalars = {
                 **{f"time/{phase}_s": seconds for phase, seconds in timings.items()},
-                "charts/SPS": int(done_steps / (time.time() - start_time)),
+                "charts/SPS": int(global_step / (time.time() - start_time)),
             }
-            if learn_start is not None and global_step > learn_start[1]:
-                scalars["charts/SPS_after_warmup"] = int(
-                    (global_step - learn_start[1]) / (time.time() - learn_start[0])
-                )
+            if learn_start is not None and step > learn_start[1]:
+                scalars["charts/SPS_after_warmup"] = int((step - learn_start[1]) / (time.time() - learn_start[0]))
             if iteration % args.log_every == 0 and "qf_losses" in out:
                 q_values, q_losses = out["qf_a_values"], out["qf_losses"]
                 scalars |= {
@@ -570,28 +892,41 @@ def train(args: Args, device):
             for tag, value in scalars.items():
                 writer.add_scalar(tag, value, global_step)
             timings = {}
-            bar.update(done_steps - bar.n)
+            bar.update(global_step - bar.n)
             last_eval = np.mean(eval_returns) if eval_returns else float("nan")
             bar.set_postfix(SPS=scalars["charts/SPS"], ret=f"{last_return:.1f}", eval=f"{last_eval:.1f}")
 
         # ---- deterministic evaluation on a separate env (the PPO+ protocol)
-        if done_steps >= next_eval or iteration == num_iterations - 1:
+        if global_step >= next_eval or iteration == num_iterations - 1:
             eval_returns = evaluate(actor, eval_env, args.eval_episodes, args.seed, device)
-            writer.add_scalar("eval/episodic_return", np.mean(eval_returns), done_steps)
-            writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), done_steps)
-            eval_history.append((done_steps, float(np.mean(eval_returns))))
+            writer.add_scalar("eval/episodic_return", np.mean(eval_returns), global_step)
+            writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
+            eval_history.append((global_step, float(np.mean(eval_returns))))
             if not args.progress_bar:  # without a bar, one line per evaluation (benchmark.sh's logs)
                 print(
-                    f"global_step={done_steps} eval/episodic_return={np.mean(eval_returns):.2f} "
-                    f"SPS={int(done_steps / (time.time() - start_time))}",
+                    f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
+                    f"SPS={int(global_step / (time.time() - start_time))}",
                     flush=True,
                 )
-            while next_eval <= done_steps:
+            while next_eval <= global_step:
                 next_eval += args.eval_every
-    bar.close()
+
+        # ---- a checkpoint at the update boundary: every --checkpoint-every steps, and when stopped by a signal
+        last = iteration == num_iterations - 1
+        if not last and (stop or (every and global_step >= next_checkpoint)):
+            write_checkpoint()
+            while every and next_checkpoint <= global_step:
+                next_checkpoint += every
+        if stop and not last:
+            name = signal.Signals(stop["signal"]).name
+            print(
+                f"stopped by {name} at step {global_step}: go on with --resume {run_dir}", file=sys.stderr, flush=True
+            )
+            close()
+            raise SystemExit(128 + stop["signal"])
 
     if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
         torch.save(
             {
                 "args": asdict(args),
@@ -605,13 +940,11 @@ def train(args: Args, device):
             model_path,
         )
         print(f"model saved to {model_path}")
-    envs.close()
-    eval_env.close()
-    writer.close()
-    if args.track:
-        wandb.finish()
+    close()
+    if os.path.exists(ckpt_path):  # the run is complete: nothing is left to resume (--save-model keeps the agent)
+        os.remove(ckpt_path)
     return SimpleNamespace(
-        run_dir=f"runs/{run_name}",
+        run_dir=run_dir,
         agent=agent,
         actor=actor,
         buffer=buffer,

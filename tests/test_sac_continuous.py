@@ -1,9 +1,11 @@
 """Tests of sac_continuous.py: the math (tanh log-prob, clipped double-Q targets, Polyak), the batched twin
 critic and the fast update against a plain CleanRL-shaped one, the data path (no reset transitions, truncation
-bootstraps), delayed policy updates, runs on MuJoCo and DM-Control, learning, determinism, bad input, save/load.
-Numbers in comments say why a threshold is where it is."""
+bootstraps), delayed policy updates, runs on MuJoCo and DM-Control, learning, determinism, bad input, save/load,
+and what SAC's checkpoints hold of their own (the shared resume tests: test_checkpoint.py). Numbers in comments say
+why a threshold is where it is."""
 
 import math
+import shutil
 import sys
 
 import gymnasium as gym
@@ -268,13 +270,16 @@ def test_runs_and_logs_cleanrl_keys(in_tmp, env_id):
     out = run("--env-id", env_id, "--total-timesteps", "310")
     scalars = read_scalars(out.run_dir)
     assert LOSS_KEYS <= set(scalars)
-    assert [s for s, _ in scalars["losses/qf_loss"]] == [150, 200, 250, 300]  # every --log-every after warm-up
+    # every --log-every vector steps after warm-up, at the env steps taken so far (the update's step included)
+    assert [s for s, _ in scalars["losses/qf_loss"]] == [151, 201, 251, 301]
     assert [s for s, _ in scalars["eval/episodic_return"]] == [200, 310]  # every --eval-every, and at the end
     assert all(math.isfinite(v) for tag in LOSS_KEYS for _, v in scalars[tag])
     assert len(out.buffer) == 310 and out.buffer.capacity == 310
     if env_id == "Hopper-v5":
         steps = [step for step, _ in scalars["charts/episodic_return"]]  # random Hopper falls within dozens of steps
-        assert len(steps) > 5 and steps == sorted(steps) and steps[-1] <= 310
+        lengths = [int(length) for _, length in scalars["charts/episodic_length"]]
+        assert len(steps) > 5 and steps[-1] <= 310
+        assert steps == np.cumsum(lengths).tolist()  # an episode is logged at the count that includes its last step
 
 
 def test_two_envs_take_one_update_per_vector_step(in_tmp):
@@ -329,6 +334,7 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
         (["--tau", "0"], "--tau must lie in (0, 1]"),
         (["--num-envs", "4", "--total-timesteps", "104", "--learning-starts", "100"], "no update would run"),
         (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
+        (["--checkpoint-every", "-1"], "--checkpoint-every must be non-negative"),
     ],
 )
 def test_bad_input_gives_one_clear_error_line(flags, message):
@@ -341,7 +347,7 @@ def test_saved_model_reproduces_the_deterministic_eval_return(in_tmp):
     path = f"{out.run_dir}/sac_continuous.cleanrl_model"
     reloaded = sac.main(["--eval-checkpoint", path, "--eval-episodes", "3", "--seed", "7", "--no-cuda"])
     assert reloaded.eval_returns == out.eval_returns
-    ckpt = torch.load(path, weights_only=False)
+    ckpt = torch.load(path, weights_only=True)  # tensors and plain data only
     assert ckpt["eval_return"] == pytest.approx(np.mean(out.eval_returns)) and ckpt["global_step"] == 300
     agent, _ = sac.load_checkpoint(path, "cpu")
     for name in ("qf", "qf_target"):
@@ -354,7 +360,7 @@ def test_saved_model_reproduces_the_deterministic_eval_return(in_tmp):
 def test_a_fixed_alpha_checkpoint_has_no_log_alpha_and_reloads_its_alpha(in_tmp):
     out = run("--save-model", "--no-autotune", "--alpha", "0.1")
     path = f"{out.run_dir}/sac_continuous.cleanrl_model"
-    assert "log_alpha" not in torch.load(path, weights_only=False) and out.agent.log_alpha is None
+    assert "log_alpha" not in torch.load(path, weights_only=True) and out.agent.log_alpha is None
     agent, _ = sac.load_checkpoint(path, "cpu")
     assert agent.log_alpha is None and agent.alpha.item() == pytest.approx(0.1) and agent.a_optimizer is None
 
@@ -362,6 +368,109 @@ def test_a_fixed_alpha_checkpoint_has_no_log_alpha_and_reloads_its_alpha(in_tmp)
 def test_missing_checkpoint_is_one_error_line():
     with pytest.raises(SystemExit, match="^error: cannot load --eval-checkpoint"):
         sac.main(["--eval-checkpoint", "/nonexistent/model.cleanrl_model", "--no-cuda"])
+
+
+# ---------------------------------------------------------------- 10. checkpoints: what is SAC's own
+def weights_only_round_trip(obj, tmp_path):
+    torch.save(obj, tmp_path / "state.pt")
+    return torch.load(tmp_path / "state.pt", weights_only=True)
+
+
+def test_the_replay_buffer_state_holds_only_its_filled_rows_and_restores_them(tmp_path):
+    buffer = sac.ReplayBuffer(100_000, 3, 2, "cpu")
+    rows = np.arange(30, dtype=np.float32)
+    buffer.add(np.stack([rows] * 3, 1), np.stack([rows] * 2, 1), rows, np.stack([-rows] * 3, 1), rows % 2)
+    state = buffer.state_dict()
+    assert state["obs"].shape == (30, 3)
+    # clones: a slice alone would serialise all 100000 rows of its storage
+    assert state["obs"].untyped_storage().nbytes() == 30 * 3 * 4
+    assert weights_only_round_trip(state, tmp_path).keys() == state.keys()
+    assert (tmp_path / "state.pt").stat().st_size < 10_000  # 100000 rows would be 4.4 MB
+
+    wrapped = sac.ReplayBuffer(5, 1, 1, "cpu")  # 8 rows into 5 after a wrap-around: pos 3, all 5 rows filled
+    for start in (0, 4):
+        x = np.arange(start, start + 4, dtype=np.float32)
+        wrapped.add(x[:, None], x[:, None], x, x[:, None], x)
+    restored = sac.ReplayBuffer(5, 1, 1, "cpu")
+    restored.load_state_dict(weights_only_round_trip(wrapped.state_dict(), tmp_path))
+    assert (restored.pos, restored.size) == (wrapped.pos, wrapped.size) == (3, 5)
+    for ours, theirs in zip(restored.fields(), wrapped.fields()):
+        assert torch.equal(ours, theirs)
+    restored.add(np.full((1, 1), 9.0), np.ones((1, 1)), np.full(1, 9.0), np.ones((1, 1)), np.zeros(1))
+    assert restored.rewards[3].item() == 9.0  # the next row goes where the saved buffer's would have
+
+
+@pytest.mark.parametrize("flags", [[], ["--no-autotune", "--alpha", "0.1"]])
+def test_the_agent_state_brings_back_the_temperature_tuned_or_fixed(flags, tmp_path):
+    args = sac.Args(hidden_size=32, **({"autotune": False, "alpha": 0.1} if flags else {}))
+    space = box([-2.0] * 2, [2.0] * 2)
+    torch.manual_seed(0)
+    agent = sac.build(args, 5, space, torch.device("cpu"))
+    for step in range(3):
+        sac.update(agent, random_batch(seed=step), True, True, args)
+    state = weights_only_round_trip(sac.agent_state(agent), tmp_path)
+    # networks, optimisers and tensors only: autotune and target_entropy are rebuilt from the args
+    keys = {"actor", "qf", "qf_target", "alpha", "q_optimizer", "actor_optimizer"}
+    assert state.keys() == keys | ({"log_alpha", "a_optimizer"} if args.autotune else set())
+
+    torch.manual_seed(1)
+    restored = sac.build(args, 5, space, torch.device("cpu"))
+    restored.alpha = torch.full_like(
+        restored.alpha, 0.5
+    )  # what a resumed run uses is the checkpoint's alpha, not build()'s
+    sac.set_agent_state(restored, state)
+    if args.autotune:
+        assert agent.log_alpha.item() < 0 and torch.equal(restored.log_alpha, agent.log_alpha)
+    else:
+        assert restored.log_alpha is None and restored.alpha.item() == pytest.approx(0.1)
+    assert torch.equal(restored.alpha, agent.alpha)
+    # and the next update is the same to the bit: weights, optimiser moments and temperature
+    for learner in (agent, restored):
+        torch.manual_seed(2)
+        sac.update(learner, random_batch(seed=9), True, True, args)
+    for name in ("actor", "qf", "qf_target"):
+        for p, q in zip(getattr(agent, name).parameters(), getattr(restored, name).parameters()):
+            assert torch.equal(p, q)
+    assert torch.equal(restored.alpha, agent.alpha)
+
+
+def test_resumes_in_the_warm_up_and_between_delayed_actor_updates_log_the_uninterrupted_run(in_tmp, monkeypatch):
+    """In-process resumes from a copy of the checkpoint at step 50 (random warm-up: the action space's RNG) and at
+    step 200 (with --policy-frequency 3 the actor loss logged at 201 is the one of step 199: `out` is carried)."""
+    keep, save_atomic = {50: in_tmp / "at50", 200: in_tmp / "at200"}, sac.save_atomic
+
+    def save_and_keep(obj, path):
+        save_atomic(obj, path)
+        if obj["global_step"] in keep:
+            keep[obj["global_step"]].mkdir()
+            shutil.copy(path, keep[obj["global_step"]] / sac.CHECKPOINT)
+
+    monkeypatch.setattr(sac, "save_atomic", save_and_keep)
+    flags = ["--policy-frequency", "3", "--eval-every", "60", "--checkpoint-every", "50"]
+    full = run(*flags)
+    monkeypatch.setattr(sac, "save_atomic", save_atomic)
+    assert not (in_tmp / full.run_dir / sac.CHECKPOINT).exists()  # a complete run leaves no checkpoint
+
+    def learning(scalars, after):
+        return {
+            tag: [(s, v) for s, v in values if s > after]
+            for tag, values in scalars.items()
+            if not tag.startswith(("time/", "charts/SPS"))
+        }
+
+    expected = read_scalars(full.run_dir)
+    for step, folder in keep.items():
+        saved = torch.load(folder / sac.CHECKPOINT, weights_only=True)
+        assert saved["buffer"]["size"] == step and len(saved["buffer"]["obs"]) == step
+        assert ("actor_loss" in saved["out"]) == (step == 200)
+        resumed = sac.main(["--resume", str(folder)])
+        assert resumed.run_dir == str(folder) and not (folder / sac.CHECKPOINT).exists()
+        got = read_scalars(folder)
+        assert min(s for values in got.values() for s, _ in values) == step + 1  # charts/SPS at iteration `step`
+        assert learning(got, 0) == learning(expected, step)
+        for p, q in zip(resumed.actor.parameters(), full.actor.parameters()):
+            assert torch.equal(p, q)
+    assert dict(expected["losses/actor_loss"])[201] == dict(read_scalars(keep[200])["losses/actor_loss"])[201]
 
 
 # ---------------------------------------------------------------- video and wandb
