@@ -689,6 +689,17 @@ def load_resume(path: str, argv) -> tuple:
     return replace(stored, **{n: getattr(given, n) for n in RESUME_MAY_CHANGE}), ckpt, ckpt_path
 
 
+def resumable_writer(run_dir: str, checkpoint_step: Optional[int]) -> SummaryWriter:
+    """The run's tensorboard writer; on resume it drops the events logged after the checkpoint (purge_step), and
+    its file, named after the second it is made, must sort after the stopped run's: tensorboard reads in name order."""
+    if checkpoint_step is None:
+        return SummaryWriter(run_dir)
+    made = [int(f.split(".")[3]) for f in os.listdir(run_dir) if f.startswith("events.out.tfevents.")]
+    while made and max(made) >= int(time.time()):
+        time.sleep(0.05)
+    return SummaryWriter(run_dir, purge_step=checkpoint_step + 1)
+
+
 @contextmanager
 def stop_signals():
     """SIGTERM and SIGINT set stop["signal"]; the loop checkpoints and exits at its next update boundary."""
@@ -787,7 +798,7 @@ def train(args: Args, device, resume=None, stop=None):
             resume="allow",
         ).id
     # on resume, the events the stopped run logged after its checkpoint are dropped: no step appears twice
-    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if ckpt else None)
+    writer = resumable_writer(run_dir, global_step if ckpt else None)
     if not ckpt:
         writer.add_text(
             "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
