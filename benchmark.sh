@@ -19,7 +19,10 @@ Runs every (configuration, env, seed) of a sweep as
 with OMP_NUM_THREADS=1, from inside the output folder, so each run writes its tensorboard events to
 <out>/runs/{env}__{config}__{seed}__{time}/ (the scripts' own layout) and its output to
 <out>/logs/<config>/<env>__<seed>.log. A run that finished leaves <out>/logs/<config>/<env>__<seed>.done and
-is skipped next time, so rerunning the same command resumes a killed or partly failed sweep.
+is skipped next time, so rerunning the same command resumes a killed or partly failed sweep: a run whose folder
+holds a checkpoint.pt goes on from it (the same command plus --resume runs/<its folder>), any other unfinished run
+starts again in a fresh folder. Ctrl-C or kill (TERM) stops the sweep: each run writes its checkpoint at its next
+update and stops (exit 130 or 143), so the next sweep resumes it.
 
   --preset NAME         one of the paper's experiments (below); --algos, --envs, --seeds narrow or override it
   --algos "A B ..."     algorithms: ppo_plus ppo trpo sac (with --preset: keep only these algorithms' configs)
@@ -39,6 +42,9 @@ on a Slurm cluster, instead of running here
   --mem M (megabytes, or 4G)  --gpus G (a count, or TYPE:COUNT)              the array tasks' sbatch options
   --sbatch-args "OPTS"  more sbatch options, long ones of one word each (e.g. "--account=rrg-me --qos=normal")
   --workers N           with --slurm: at most N tasks of the array at once (--array=1-K%N); no limit by default
+  --signal-lead S       S seconds (default 300) before a task's time limit, Slurm sends it USR1 (--signal=B:USR1@S):
+                        its run checkpoints, the task requeues itself and resumes (Slurm may signal up to 60 s
+                        early; a requeued task waits ~2.5 min at Slurm's defaults); 0: no signal, no requeue
 The script goes to <out>/slurm/<time>/array.sbatch; its task i runs line i of manifest beside it
 ("config|algo|env|seed|command") through `benchmark.sh --slurm-task`, with the same log and .done marker as a
 local run, so `plot_results.py <out>` reads a cluster's sweep as it reads a local one, and rerunning the same
@@ -122,17 +128,29 @@ parse_seeds() {  # "1-5" | "1 2 3" | "1,2,3" -> "1 2 3 4 5", as decimal integers
   echo "${out[*]}"
 }
 
-# ---- one run, as a local sweep and a Slurm array task both run it: its log, its .done or .failed marker, and a
-# clean slate for a retry
+# ---- one run, as a local sweep and a Slurm array task both run it: its log, its .done, .stopped or .failed marker,
+# and its run folder: the one holding a checkpoint.pt is resumed, else a fresh one
 base_of() { echo "$OUT/logs/$1/${2//\//_}__$3"; }           # config env seed -> logs/<config>/<env>__<seed>
-run_dirs_of() (  # config env seed -> the run folders that run has written; fails if none
+run_dirs_of() (  # config env seed -> the run folders that run has written, oldest first; fails if none
   set +f
   local d found=1
   for d in "$OUT/runs/${2//\//_}__$1__$3__"*; do [[ -d "$d" ]] && echo "$d" && found=0; done
   return $found
 )
+checkpoint_of() {  # config env seed -> the latest of its run folders that holds a checkpoint.pt; fails if none
+  local d last=""
+  while IFS= read -r d; do [[ ! -f "$d/checkpoint.pt" ]] || last="$d"; done < <(run_dirs_of "$@")
+  [[ -n "$last" ]] && echo "$last"
+}
+# the run's command, started in the background so that a signal reaches this shell while it waits: SIGTERM or
+# SIGINT here (the local sweep's on_signal, Slurm's scancel, --signal-lead's USR1 in a task) is passed on to the
+# run as SIGTERM, and the run checkpoints at its next update and exits 143
+RUN_PID="" STOPPING=0
+stop_run() { STOPPING=1; [[ -z "$RUN_PID" ]] || kill -TERM "$RUN_PID" 2>/dev/null; }
 run_one() {  # label threads where name env seed cmd -> the run's exit status
+  trap stop_run TERM INT  # (Ctrl-C signals the run itself as well; a run keeps the first signal it gets)
   local label="$1" threads="$2" where="$3" name="$4" env="$5" seed="$6" cmd="$7" base rc start=$SECONDS d lock
+  local resume run
   base="$(base_of "$name" "$env" "$seed")"
   mkdir -p "$(dirname "$base")"
   # the log, locked while the run lives: a second copy of the run (the same array submitted twice, a local
@@ -142,16 +160,38 @@ run_one() {  # label threads where name env seed cmd -> the run's exit status
     flock -n -E 75 "$lock" 2>/dev/null
     (($? != 75)) || { echo "[$label] $name $env seed $seed is running elsewhere: left alone"; return 75; }
   fi
-  rm -f "$base.failed" "$base.done"
-  # an interrupted or failed earlier attempt leaves a partial run folder: remove it, one folder per run
-  while IFS= read -r d; do rm -rf "$d"; done < <(run_dirs_of "$name" "$env" "$seed")
-  echo "[$label] start $name $env seed $seed"
-  echo "# in $OUT$where with OMP_NUM_THREADS=$threads: $cmd" >"$base.log"
-  (cd "$OUT" && OMP_NUM_THREADS="$threads" exec bash -c "$cmd") >>"$base.log" 2>&1 </dev/null
-  rc=$?
+  rm -f "$base.failed" "$base.stopped" "$base.done"
+  # one folder per run: the latest one with a checkpoint goes on where it stopped (the scripts run inside $OUT,
+  # so it is runs/<folder>); the others (attempts that stopped before their first checkpoint) are removed
+  resume="$(checkpoint_of "$name" "$env" "$seed")" run="$cmd"
+  while IFS= read -r d; do [[ "$d" == "$resume" ]] || rm -rf "$d"; done < <(run_dirs_of "$name" "$env" "$seed")
+  if [[ -n "$resume" ]]; then
+    resume="runs/${resume##*/}" run+=" --resume $(printf '%q' "runs/${resume##*/}")"
+    echo "[$label] resume $name $env seed $seed from $resume/checkpoint.pt"
+    echo "# resuming $resume in $OUT$where with OMP_NUM_THREADS=$threads: $run" >>"$base.log"
+  else
+    echo "[$label] start $name $env seed $seed"
+    echo "# in $OUT$where with OMP_NUM_THREADS=$threads: $run" >"$base.log"
+  fi
+  if ((STOPPING)); then
+    rc=143
+  else
+    (cd "$OUT" && OMP_NUM_THREADS="$threads" exec bash -c "$run") >>"$base.log" 2>&1 </dev/null &
+    RUN_PID=$!
+    ((!STOPPING)) || kill -TERM "$RUN_PID" 2>/dev/null  # a signal just before it started
+    while :; do wait "$RUN_PID"; rc=$?; kill -0 "$RUN_PID" 2>/dev/null || break; done  # a trap ends a wait early
+    RUN_PID=""
+  fi
   if ((rc == 0)); then
     printf '%s\n' "$cmd" >"$base.done.tmp" && mv "$base.done.tmp" "$base.done"
     echo "[$label] done  $name $env seed $seed ($((SECONDS - start)) s)"
+  elif ((rc == 130 || rc == 143)); then  # stopped by a signal: not a failure, and its checkpoint is kept
+    echo "$rc" >"$base.stopped"
+    if checkpoint_of "$name" "$env" "$seed" >/dev/null; then
+      echo "[$label] stopped $name $env seed $seed (exit $rc) at its checkpoint: the same command resumes it"
+    else
+      echo "[$label] stopped $name $env seed $seed (exit $rc) before its first checkpoint: the same command restarts it"
+    fi
   else
     echo "$rc" >"$base.failed"
     echo "[$label] FAILED $name $env seed $seed (exit $rc): $base.log"
@@ -170,17 +210,34 @@ is_done() {  # algo name env seed cmd
   fi
 }
 
-# an array task of --slurm (its sbatch script calls this): run line I of the manifest
+# an array task of --slurm (its sbatch script calls this): run line I of the manifest. --signal-lead's USR1 (sent
+# to this shell alone, ahead of the time limit) stops the run at its checkpoint, and the task requeues itself: Slurm
+# does not requeue a job that reached its time limit. A TERM (scancel, the limit itself) stops the run the same
+# way, with no requeue
 if [[ "${1:-}" == --slurm-task ]]; then
+  REQUEUE=0
+  trap 'REQUEUE=1; stop_run' USR1
   [[ $# -eq 4 && "$4" =~ ^[1-9][0-9]*$ ]] || die "--slurm-task takes OUT MANIFEST INDEX (the array script of --slurm calls it)"
   OUT="$2" task="$(sed -n "${4}p" "$3" 2>/dev/null)"
   [[ -n "$task" ]] || die "no line $4 in the manifest '$3'"
   IFS='|' read -r name algo env seed cmd <<<"$task"
   # a requeued task, or a script submitted again by hand, leaves a finished run alone
   if is_done "$algo" "$name" "$env" "$seed" "$cmd"; then echo "[$4] $name $env seed $seed is already done"; exit 0; fi
-  run_one "$4/$(wc -l <"$3")" "${SLURM_CPUS_PER_TASK:-1}" \
-    " on ${SLURMD_NODENAME:-$HOSTNAME}, Slurm job ${SLURM_ARRAY_JOB_ID:-?}_$4" "$name" "$env" "$seed" "$cmd"
-  exit
+  label="$4/$(wc -l <"$3")" id="${SLURM_ARRAY_JOB_ID:-?}_$4"
+  run_one "$label" "${SLURM_CPUS_PER_TASK:-1}" " on ${SLURMD_NODENAME:-$HOSTNAME}, Slurm job $id" \
+    "$name" "$env" "$seed" "$cmd"
+  rc=$?
+  ((REQUEUE && rc == 143)) || exit $rc
+  # written first: a requeue ends this task at once
+  note="the time limit is near (--signal-lead): requeued as Slurm job $id, which resumes the run from its checkpoint"
+  echo "# $note" >>"$(base_of "$name" "$env" "$seed").log"
+  echo "[$label] $note"
+  if ! said="$(scontrol requeue "$id" 2>&1)"; then
+    note="scontrol requeue $id failed (${said%%$'\n'*}): the same benchmark.sh command resumes the run"
+    echo "# $note" >>"$(base_of "$name" "$env" "$seed").log"
+    echo "[$label] $note" >&2
+  fi
+  exit $rc
 fi
 
 warn() { echo "benchmark.sh: warning: $*" >&2; }
@@ -224,7 +281,7 @@ refuse_queued_runs() {  # a run of the sweep still queued or running in an array
 }
 
 # ---- arguments
-PRESET="" ALGOS="" ENVS="" SEEDS="" BUDGET="" WORKERS="" OUT="" DRY_RUN=0 SLURM=0 SBATCH_ARGS=""
+PRESET="" ALGOS="" ENVS="" SEEDS="" BUDGET="" WORKERS="" OUT="" DRY_RUN=0 SLURM=0 SBATCH_ARGS="" LEAD=""
 ARGV=("$@")
 declare -A ALGO_ARGS=() SB=()
 # the array tasks' sbatch options: the form each takes
@@ -235,6 +292,22 @@ declare -A SB_HINT=([partition]="a partition name (or several, comma-separated)"
                     [gpus]="a count, or TYPE:COUNT")
 PASSTHROUGH=()
 need() { [[ $# -ge 2 && -n "$2" ]] || die "$1 needs a value"; }
+time_seconds() {  # a --time -> seconds (none if UNLIMITED): MM, MM:SS, HH:MM:SS, D-HH, D-HH:MM, D-HH:MM:SS
+  local t="$1" d=0 f
+  case "$t" in UNLIMITED | INFINITE) return ;; esac
+  if [[ "$t" == *-* ]]; then
+    d="${t%%-*}" t="${t#*-}"
+    IFS=: read -ra f <<<"$t:0:0"
+    echo $((10#$d * 86400 + 10#${f[0]} * 3600 + 10#${f[1]} * 60 + 10#${f[2]}))
+  else
+    IFS=: read -ra f <<<"$t"
+    case ${#f[@]} in
+      1) echo $((10#${f[0]} * 60)) ;;
+      2) echo $((10#${f[0]} * 60 + 10#${f[1]})) ;;
+      *) echo $((10#${f[0]} * 3600 + 10#${f[1]} * 60 + 10#${f[2]})) ;;
+    esac
+  fi
+}
 while [[ $# -gt 0 ]]; do
   case "$1" in
     -h | --help) usage; exit 0 ;;
@@ -254,6 +327,7 @@ while [[ $# -gt 0 ]]; do
     --slurm) SLURM=1; shift ;;
     --partition | --cpus-per-task | --time | --mem | --gpus) need "$@"; SB["${1#--}"]="$2"; shift 2 ;;
     --sbatch-args) need "$@"; SBATCH_ARGS+=" $2"; shift 2 ;;
+    --signal-lead) need "$@"; LEAD="$2"; shift 2 ;;
     --) shift; PASSTHROUGH=("$@"); break ;;
     *) die "unknown option '$1' (script flags go after --; see --help)" ;;
   esac
@@ -277,6 +351,16 @@ for k in "${!SB[@]}"; do
   ((SLURM)) || die "--$k is an option of the Slurm jobs: it needs --slurm"
   [[ "${SB[$k]}" =~ ${SB_FORM[$k]} ]] || die "--$k takes ${SB_HINT[$k]}, not '${SB[$k]}'"
 done
+if [[ -n "$LEAD" ]]; then
+  ((SLURM)) || die "--signal-lead is an option of the Slurm jobs: it needs --slurm"
+  [[ "$LEAD" =~ ^[0-9]+$ ]] && ((10#$LEAD <= 65535)) ||
+    die "--signal-lead takes whole seconds from 0 (no signal) to 65535, not '$LEAD'"
+  LEAD=$((10#$LEAD))
+  limit="$(time_seconds "${SB[time]:-UNLIMITED}")"
+  [[ -z "$limit" ]] || ((LEAD < limit)) ||
+    die "--signal-lead $LEAD is not shorter than --time ${SB[time]} ($limit s): each task would be stopped at once"
+fi
+: "${LEAD:=300}"
 # what sbatch's #SBATCH parser reads otherwise than the shell: a comment, an escape, quotes (and % in --output)
 sbatch_safe() { [[ "$1" != *[%#\\\'\"]* ]]; }
 slurm_out_ok() {  # path
@@ -291,6 +375,7 @@ for o in $SBATCH_ARGS; do
   for own in array output error chdir; do
     [[ ${#k} -gt 3 && "--$own" == "$k"* ]] && die "--sbatch-args cannot set $k (--$own): --slurm sets the array, its output and its folder"
   done
+  [[ ${#k} -gt 3 && "--signal" == "$k"* ]] && die "--sbatch-args cannot set $k (--signal): --slurm sets it, as --signal-lead says"
 done
 
 if [[ -n "$PRESET" ]]; then
@@ -358,7 +443,9 @@ write_array_script() {  # dir -> the sbatch script of the runs in dir/manifest, 
   echo "# benchmark.sh $(printf '%q ' "${ARGV[@]}")"
   echo "# the ${#TODO[@]} runs of the sweep in $OUT not done then ($SKIPPED were), one array task each: task i runs line i"
   echo "# of manifest (\"config|algo|env|seed|command\") as a local sweep runs it, logging to logs/<config>/<env>__<seed>.log."
-  echo "# To rerun the runs that failed or were cut off, run the same benchmark.sh command again."
+  ((!LEAD)) || echo "# $LEAD s before a task's time limit Slurm sends it USR1: the run checkpoints, the task requeues itself."
+  echo "# To rerun the runs that failed or were cut off, run the same benchmark.sh command again: each resumes from its"
+  echo "# checkpoint where it has one."
   for o in "${SBATCH_OPTS[@]}"; do echo "#SBATCH $o"; done
   printf 'exec %q --slurm-task %q %q "${SLURM_ARRAY_TASK_ID:?submit this job array with sbatch}"\n' \
     "$ROOT/benchmark.sh" "$OUT" "$1/manifest"
@@ -389,6 +476,9 @@ if ((SLURM)); then
   for run in "${TODO[@]}"; do echo "$run"; done >"$dir/manifest"
   SBATCH_OPTS=(--job-name="benchmark-${OUT##*/}" --array="1-${#TODO[@]}${WORKERS:+%$WORKERS}"
                --output="$dir/task-%A_%a.out" --chdir="$OUT" --export=ALL --cpus-per-task="${SB[cpus-per-task]:-1}")
+  # --signal-lead: USR1 to the batch shell ahead of the limit; requeueable whatever the cluster's JobRequeue, and
+  # the task's output appended to, not truncated, by each start
+  ((!LEAD)) || SBATCH_OPTS+=(--signal="B:USR1@$LEAD" --requeue --open-mode=append)
   for o in partition time mem gpus; do [[ -z "${SB[$o]:-}" ]] || SBATCH_OPTS+=("--$o=${SB[$o]}"); done
   SBATCH_OPTS+=($SBATCH_ARGS)
   write_array_script "$dir" >"$dir/array.sbatch"
@@ -422,16 +512,12 @@ fi
 # ---- running: at most $WORKERS at once; a failure does not stop the others
 lock_out
 refuse_queued_runs
-kill_tree() {  # the process first, so it cannot report its children's deaths, then its children
-  local c kids; kids="$(pgrep -P "$1" 2>/dev/null)"
-  kill -TERM "$1" 2>/dev/null
-  for c in $kids; do kill_tree "$c"; done
-}
-on_signal() {  # exit status: 128 + the signal's number
+on_signal() {  # each run writes its checkpoint at its next update and stops; exit status: 128 + the signal's number
   trap - INT TERM
-  local j; for j in $(jobs -p); do kill_tree "$j"; done
+  echo "benchmark.sh: stopping: each run checkpoints at its next update and stops" >&2
+  local j; for j in $(jobs -p); do kill -TERM "$j" 2>/dev/null; done  # a worker passes it on to its run
   wait
-  echo "benchmark.sh: interrupted; finished runs are kept: the same command resumes the sweep" >&2
+  echo "benchmark.sh: interrupted; the same command resumes the sweep, each stopped run from its checkpoint" >&2
   exit "$1"
 }
 trap 'on_signal 130' INT
@@ -447,16 +533,22 @@ for run in "${TODO[@]}"; do
 done
 wait
 
-FAILED=()
+FAILED=() STOPPED=()
 for run in "${TODO[@]}"; do
   IFS='|' read -r name algo env seed cmd <<<"$run"
   base="$(base_of "$name" "$env" "$seed")"
-  [[ -f "$base.done" ]] || FAILED+=("$name $env seed $seed (exit $(cat "$base.failed" 2>/dev/null || echo '?')): $base.log")
+  if [[ -f "$base.stopped" ]]; then  # its run was sent a signal by hand: a rerun resumes it
+    STOPPED+=("$name $env seed $seed (exit $(cat "$base.stopped")): $base.log")
+  elif [[ ! -f "$base.done" ]]; then
+    FAILED+=("$name $env seed $seed (exit $(cat "$base.failed" 2>/dev/null || echo '?')): $base.log")
+  fi
 done
-echo "benchmark.sh: $((${#TODO[@]} - ${#FAILED[@]})) runs finished, $SKIPPED skipped (already done), ${#FAILED[@]} failed"
-if ((${#FAILED[@]})); then
-  printf '  failed: %s\n' "${FAILED[@]}"
-  echo "rerun the same command to retry only what is missing"
+echo "benchmark.sh: $((${#TODO[@]} - ${#FAILED[@]} - ${#STOPPED[@]})) runs finished, $SKIPPED skipped (already done)," \
+  "${#FAILED[@]} failed${STOPPED[*]:+, ${#STOPPED[@]} stopped}"
+if ((${#FAILED[@]} + ${#STOPPED[@]})); then
+  ((!${#FAILED[@]})) || printf '  failed: %s\n' "${FAILED[@]}"
+  ((!${#STOPPED[@]})) || printf '  stopped: %s\n' "${STOPPED[@]}"
+  echo "rerun the same command to retry only what is missing (a run with a checkpoint goes on from it)"
   exit 1
 fi
 echo "plot them: python plot_results.py $OUT"

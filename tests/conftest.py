@@ -56,19 +56,54 @@ def commands(*args):
 
 
 FAKE_PYTHON = """#!{python}
-# stands in for the interpreter: records how it was started, makes its run folder as the scripts do, sleeps,
-# exits with FAKE_EXIT
-import json, os, sys, time
+# stands in for the interpreter as the scripts behave: records how it was started, makes its run folder (or, with
+# --resume FOLDER, goes on in that folder from its checkpoint.pt), "trains" for FAKE_SLEEP seconds in updates of
+# 0.05 s, writing checkpoint.pt (the seconds trained) every FAKE_CHECKPOINT_EVERY seconds (0: never), and exits with
+# FAKE_EXIT, removing its checkpoint when that is 0. SIGTERM or SIGINT: a checkpoint at the next update, then exit
+# 143 or 130 with the scripts' message
+import json, os, signal, sys, time
 argv = sys.argv[1:]
 val = lambda flag: argv[argv.index(flag) + 1]
 record = lambda **kw: open(os.environ["FAKE_RECORD"], "a").write(json.dumps(dict(pid=os.getpid(), **kw)) + "\\n")
-start = time.time()
+stop = []
+for s in (signal.SIGTERM, signal.SIGINT):
+    signal.signal(s, lambda signum, frame: stop.append(signum))
+start, trained = time.time(), 0.0
 record(event="start", argv=argv, omp=os.environ.get("OMP_NUM_THREADS"), cwd=os.getcwd(), time=start)
-env = val('--env-id').replace('/', '_')
-os.makedirs(f"runs/{{env}}__{{val('--exp-name')}}__{{val('--seed')}}__{{int(start * 1e6)}}")
-time.sleep(float(os.environ.get("FAKE_SLEEP", "0.4")))
+if "--resume" in argv:
+    run_dir = val("--resume")
+    try:
+        trained = json.load(open(f"{{run_dir}}/checkpoint.pt"))["trained"]
+    except (OSError, ValueError) as e:
+        sys.exit(f"error: cannot --resume {{run_dir}}: {{e}}")
+    print(f"resuming {{run_dir}} at step {{trained:.2f}}", flush=True)
+else:
+    env = val("--env-id").replace("/", "_")
+    run_dir = f"runs/{{env}}__{{val('--exp-name')}}__{{val('--seed')}}__{{int(start * 1e6)}}"
+    os.makedirs(run_dir)
+ckpt = f"{{run_dir}}/checkpoint.pt"
+
+def checkpoint():
+    with open(f"{{ckpt}}.tmp", "w") as f:
+        json.dump(dict(trained=trained, argv=argv), f)
+    os.replace(f"{{ckpt}}.tmp", ckpt)
+
+total, every = float(os.environ.get("FAKE_SLEEP", "0.4")), float(os.environ.get("FAKE_CHECKPOINT_EVERY", "0"))
+while trained < total - 1e-9:
+    time.sleep(min(0.05, total - trained))
+    trained = min(total, trained + 0.05)
+    if trained < total - 1e-9 and (stop or every and int(trained / every) > int((trained - 0.05) / every)):
+        checkpoint()
+    if stop and trained < total - 1e-9:
+        record(event="stopped", signal=stop[0], trained=trained, time=time.time())
+        name = signal.Signals(stop[0]).name
+        print(f"stopped by {{name}} at step {{trained:.2f}}: go on with --resume {{run_dir}}", file=sys.stderr)
+        sys.exit(128 + stop[0])
+code = int(os.environ.get("FAKE_EXIT", "0"))
+if code == 0 and os.path.exists(ckpt):
+    os.remove(ckpt)
 record(event="end", time=time.time())
-sys.exit(int(os.environ.get("FAKE_EXIT", "0")))
+sys.exit(code)
 """
 
 

@@ -377,10 +377,43 @@ def test_a_retry_removes_only_its_own_partial_folder(tmp_path, fake_python):
     assert set(others) <= set(names)  # and no other run's folder was touched
 
 
-def test_ctrl_c_stops_every_run_of_the_sweep(tmp_path, fake_python):
+def wait_for_records(records, proc, predicate, what, timeout=60):
+    """Polls the stand-in's records until predicate(records) holds; fails if proc exits or timeout passes first."""
+    deadline = time.monotonic() + timeout
+    while not predicate(read_records(records)):
+        assert time.monotonic() < deadline and proc.poll() is None, what
+        time.sleep(0.1)
+
+
+def starts(records):
+    return [r for r in read_records(records) if r["event"] == "start"]
+
+
+def assert_resumed_in_their_folders(out, records, before, stopped):
+    """A later sweep resumed each of the stopped runs (config ppo, env Hopper-v5) in the folder it stopped in, with
+    the same command plus --resume runs/<that folder>, and finished it; each log says so."""
+    resumed = {r["argv"][-1]: r for r in starts(records)[before:] if "--resume" in r["argv"]}
+    assert sorted(resumed) == sorted(f"runs/{d.name}" for d in stopped)
+    for d in stopped:
+        r = resumed[f"runs/{d.name}"]
+        assert r["argv"][-2] == "--resume" and "--resume" not in r["argv"][:-2] and r["cwd"] == str(out)
+        assert not (d / "checkpoint.pt").exists()  # the run completed, so it removed its checkpoint
+        seed = d.name.split("__")[2]
+        base = out / "logs" / "ppo" / f"Hopper-v5__{seed}"
+        log = base.with_suffix(".log").read_text().splitlines()
+        first, cmd = log[0], base.with_suffix(".done").read_text().strip()
+        assert first.endswith(f": {cmd}") and "--resume" not in cmd  # .done holds the sweep's own command
+        assert f"# resuming runs/{d.name} in {out} with OMP_NUM_THREADS=1: {cmd} --resume runs/{d.name}" in log
+        assert any(ln.startswith(f"resuming runs/{d.name} at step ") for ln in log)
+        assert not base.with_suffix(".stopped").exists()
+
+
+def test_ctrl_c_lets_every_run_checkpoint_and_the_next_sweep_resumes_them(tmp_path, fake_python):
     fake, records = fake_python
+    out = tmp_path / "sweep"
+    args = [BENCH, *"--algos ppo --envs Hopper-v5 --seeds 1-4 --workers 2 --out".split(), str(out)]
     proc = subprocess.Popen(
-        [BENCH, *"--algos ppo --envs Hopper-v5 --seeds 1-4 --workers 2 --out".split(), str(tmp_path / "sweep")],
+        args,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -389,33 +422,120 @@ def test_ctrl_c_stops_every_run_of_the_sweep(tmp_path, fake_python):
         # bash cannot trap a signal ignored when it starts, as it is where pytest runs in the background
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
-    deadline = time.monotonic() + 60
-    while len(read_records(records)) < 2:
-        assert time.monotonic() < deadline and proc.poll() is None, "the runs never started"
-        time.sleep(0.1)
+    wait_for_records(records, proc, lambda recs: len(recs) >= 2, "the runs never started")
     os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole foreground group
-    _, err = proc.communicate(timeout=30)
+    stdout, err = proc.communicate(timeout=30)
     assert proc.returncode == 130 and "interrupted" in err
-    for r in read_records(records):
+    recs = read_records(records)
+    for r in recs:
         with pytest.raises(ProcessLookupError):
             os.kill(r["pid"], 0)
-    assert len(read_records(records)) == 2  # no run started after the interrupt, none finished
-    assert not list((tmp_path / "sweep" / "logs").glob("*/*.done"))
+    # no run started after the interrupt, none finished: each wrote its checkpoint and stopped (SIGINT: 130)
+    assert [r["event"] for r in recs].count("start") == 2 and not [r for r in recs if r["event"] == "end"]
+    assert sorted(r["signal"] for r in recs if r["event"] == "stopped") == [signal.SIGINT, signal.SIGINT]
+    stopped = sorted((out / "runs").iterdir())
+    assert len(stopped) == 2 and all((d / "checkpoint.pt").exists() for d in stopped)
+    assert not list((out / "logs").glob("*/*.done"))
+    assert sorted(p.read_text() for p in (out / "logs").glob("*/*.stopped")) == ["130\n", "130\n"]
+    for d in stopped:
+        assert f"stopped ppo Hopper-v5 seed {d.name.split('__')[2]} (exit 130) at its checkpoint" in stdout
+    # the same command again: the two stopped runs go on from their checkpoints, the two others start
+    res = subprocess.run(args, capture_output=True, text=True, env=fake_env(fake, records, FAKE_SLEEP="1"), timeout=60)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "4 runs finished, 0 skipped (already done), 0 failed" in res.stdout
+    assert_resumed_in_their_folders(out, records, 2, stopped)
+    assert len(list((out / "runs").iterdir())) == 4 and len(list((out / "logs").glob("*/*.done"))) == 4
+
+
+def test_a_sweep_stopped_by_sigterm_resumes_the_runs_with_a_checkpoint_and_restarts_the_others(tmp_path, fake_python):
+    """kill <pid> (TERM to benchmark.sh alone): it passes the signal on, and each run checkpoints and stops. The next
+    sweep resumes a run whose folder holds a checkpoint, removing that run's older folders, and restarts in a fresh
+    folder a run that stopped before its first checkpoint."""
+    fake, records = fake_python
+    out = tmp_path / "sweep"
+    args = [BENCH, *"--algos ppo --envs Hopper-v5 --seeds 1-2 --workers 2 --out".split(), str(out)]
+    proc = subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=fake_env(fake, records, FAKE_SLEEP="60")
+    )
+    wait_for_records(records, proc, lambda recs: len(recs) >= 2, "the runs never started")
+    os.kill(proc.pid, signal.SIGTERM)
+    stdout, err = proc.communicate(timeout=30)
+    assert proc.returncode == 143 and "interrupted" in err, stdout + err
+    assert sorted(r["signal"] for r in read_records(records) if r["event"] == "stopped") == [15, 15]
+    seed1, seed2 = (next((out / "runs").glob(f"Hopper-v5__ppo__{s}__*")) for s in (1, 2))
+    assert "stopped by SIGTERM at step" in (out / "logs" / "ppo" / "Hopper-v5__1.log").read_text()
+    # seed 2 as if it had stopped before its first checkpoint; seed 1 with an older attempt's folder beside its own
+    (seed2 / "checkpoint.pt").unlink()
+    older = out / "runs" / "Hopper-v5__ppo__1__1"
+    older.mkdir()
+    res = subprocess.run(args, capture_output=True, text=True, env=fake_env(fake, records, FAKE_SLEEP="1"), timeout=60)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f"[1/2] resume ppo Hopper-v5 seed 1 from runs/{seed1.name}/checkpoint.pt" in res.stdout
+    assert "[2/2] start ppo Hopper-v5 seed 2" in res.stdout
+    assert_resumed_in_their_folders(out, records, 2, [seed1])
+    [restart] = [r for r in starts(records)[2:] if "--resume" not in r["argv"]]
+    assert restart["argv"][restart["argv"].index("--seed") + 1] == "2"
+    names = run_folders(out)
+    assert seed1.name in names and older.name not in names and seed2.name not in names and len(names) == 2
+    log2 = (out / "logs" / "ppo" / "Hopper-v5__2.log").read_text()
+    assert log2.startswith("# in ") and "resuming" not in log2  # a fresh log for a fresh start
+
+
+def test_a_run_stopped_on_its_own_is_reported_apart_from_failures(tmp_path, fake_python):
+    """A run sent SIGTERM by hand while the sweep goes on: listed as stopped, not failed, and its checkpoint kept."""
+    fake, records = fake_python
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen(
+        [BENCH, *"--algos ppo --envs Hopper-v5 --seeds 1 --out".split(), str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=fake_env(fake, records, FAKE_SLEEP="60"),
+    )
+    wait_for_records(records, proc, lambda recs: len(recs) >= 1, "the run never started")
+    os.kill(read_records(records)[0]["pid"], signal.SIGTERM)
+    stdout, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 1
+    log = out / "logs" / "ppo" / "Hopper-v5__1.log"
+    assert "0 runs finished, 0 skipped (already done), 0 failed, 1 stopped" in stdout
+    assert f"  stopped: ppo Hopper-v5 seed 1 (exit 143): {log}" in stdout
+    assert not (out / "logs" / "ppo" / "Hopper-v5__1.failed").exists()
+    [run] = (out / "runs").iterdir()
+    assert (run / "checkpoint.pt").exists()
+
+
+def test_a_failed_run_with_a_periodic_checkpoint_is_resumed_on_the_retry(tmp_path, fake_python):
+    fake, records = fake_python
+    out = tmp_path / "sweep"
+    args = [BENCH, *"--algos ppo --envs Hopper-v5 --seeds 1 --out".split(), str(out)]
+    crash = fake_env(fake, records, FAKE_SLEEP="0.5", FAKE_CHECKPOINT_EVERY="0.2", FAKE_EXIT="3")
+    res = subprocess.run(args, capture_output=True, text=True, env=crash, timeout=60)
+    assert res.returncode == 1 and "FAILED ppo Hopper-v5 seed 1 (exit 3)" in res.stdout
+    [run] = (out / "runs").iterdir()
+    assert (run / "checkpoint.pt").exists()
+    res = subprocess.run(args, capture_output=True, text=True, env=fake_env(fake, records), timeout=60)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert_resumed_in_their_folders(out, records, 1, [run])
+    assert not (out / "logs" / "ppo" / "Hopper-v5__1.failed").exists()
 
 
 def test_a_killed_sweep_resumes_where_it_stopped(tmp_path):
-    """Kill the sweep while its second run trains; the rerun skips the first and redoes the second, whose partial
-    run folder is replaced, so each run keeps exactly one folder."""
-    long_ppo = ["--algo-args", "ppo=--total-timesteps 2000000"]  # after the sweep's budget, so it wins
+    """Kill the sweep (TERM) while its second run, PPO+, trains: the run checkpoints and stops. The rerun skips the
+    first run and resumes the second in its own folder, which ends with each evaluation step exactly once."""
     args = [
         "--algos",
-        "trpo ppo",
-        *"--envs InvertedPendulum-v5 --seeds 97 --workers 1 --total-timesteps 256 --out".split(),
+        "trpo ppo_plus",
+        *"--envs InvertedPendulum-v5 --seeds 97 --workers 1 --total-timesteps 4000 --out".split(),
         str(tmp_path),
+        "--algo-args",
+        "trpo=--total-timesteps 256 --num-steps 128",
+        "--algo-args",
+        "ppo_plus=--num-steps 200 --minibatch-size 50 --buffer-size 400 --update-epochs 2 --num-action-samples 2 "
+        "--hidden-size 64 --checkpoint-every 200",
+        *"-- --eval-every 400 --eval-episodes 1".split(),
     ]
-    tail = ["--", "--num-steps", "128", "--eval-every", "128", "--eval-episodes", "1"]
     proc = subprocess.Popen(
-        [BENCH, *args, *long_ppo, *tail],
+        [BENCH, *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -423,36 +543,39 @@ def test_a_killed_sweep_resumes_where_it_stopped(tmp_path):
         start_new_session=True,
     )
     deadline = time.monotonic() + 120
-    while not list((tmp_path / "runs").glob("*__ppo__97__*")):  # the second run has built its envs
-        assert time.monotonic() < deadline and proc.poll() is None, "the second run never started"
+    while not list((tmp_path / "runs").glob("*__ppo_plus__97__*/checkpoint.pt")):  # the second run has checkpointed
+        assert time.monotonic() < deadline and proc.poll() is None, "the second run never wrote a checkpoint"
         time.sleep(0.2)
-    time.sleep(1.0)
-    partial = [n for n in run_folders(tmp_path) if "__ppo__" in n]
-    second = bench(*args, *tail)  # the same folder while the sweep runs: refused, nothing touched
+    [partial] = [n for n in run_folders(tmp_path) if "__ppo_plus__" in n]
+    second = bench(*args)  # the same folder while the sweep runs: refused, nothing touched
     assert second.returncode == 2 and second.stderr.startswith("error: another benchmark.sh is running in")
-    assert [n for n in run_folders(tmp_path) if "__ppo__" in n] == partial
+    assert [n for n in run_folders(tmp_path) if "__ppo_plus__" in n] == [partial]
     os.kill(proc.pid, signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 143
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, out + err
     assert "interrupted" in err
-    assert not (tmp_path / "logs" / "ppo" / "InvertedPendulum-v5__97.done").exists()
+    log = tmp_path / "logs" / "ppo_plus" / "InvertedPendulum-v5__97.log"
+    assert not log.with_suffix(".done").exists() and log.with_suffix(".stopped").read_text() == "143\n"
+    [stopped_at] = [int(ln.split()[5].rstrip(":")) for ln in log.read_text().splitlines() if "stopped by SIGTERM" in ln]
+    assert 200 <= stopped_at < 4000 and (tmp_path / "runs" / partial / "checkpoint.pt").exists()
     # no training process outlives the sweep
-    assert (
-        subprocess.run(
-            ["pgrep", "-f", "ppo_continuous.py --exp-name ppo --env-id InvertedPendulum-v5 --seed 97"],
-            capture_output=True,
-        ).returncode
-        == 1
-    )
-    time.sleep(1.1)  # the rerun's folder gets a later timestamp
+    seed97 = "ppo_plus_continuous.py --exp-name ppo_plus --env-id InvertedPendulum-v5 --seed 97"
+    assert subprocess.run(["pgrep", "-f", seed97], capture_output=True).returncode == 1
     trpo_before = [n for n in run_folders(tmp_path) if "__trpo__" in n]
-    res = bench(*args, *tail)
+    res = bench(*args)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "1 runs to do (1 already done)" in res.stdout
-    folders = run_folders(tmp_path)
-    assert [n for n in folders if "__trpo__" in n] == trpo_before
-    ppo_now = [n for n in folders if "__ppo__" in n]
-    assert len(partial) == 1 and len(ppo_now) == 1 and ppo_now != partial
+    assert [n for n in run_folders(tmp_path) if "__trpo__" in n] == trpo_before
+    assert [n for n in run_folders(tmp_path) if "__ppo_plus__" in n] == [partial]  # the same folder, resumed
+    text = log.read_text()
+    assert f"resuming runs/{partial} at step {stopped_at}" in text
+    assert [ln.split()[0] for ln in text.splitlines() if "eval/episodic_return=" in ln] == [
+        f"global_step={s}" for s in range(400, 4001, 400)
+    ]
+    scalars = read_scalars(tmp_path / "runs" / partial)
+    assert [s for s, _ in scalars["eval/episodic_return"]] == list(range(400, 4001, 400))
+    assert [s for s, _ in scalars["losses/policy_loss"]] == list(range(200, 4001, 200))
+    assert not (tmp_path / "runs" / partial / "checkpoint.pt").exists()
 
 
 @pytest.mark.parametrize(

@@ -102,6 +102,8 @@ def test_dry_run_writes_the_array_script_and_its_manifest_and_submits_nothing(tm
         "a100:1",
         "--workers",
         "3",
+        "--signal-lead",
+        "600",
         "--sbatch-args",
         "--account=rrg-me --qos=normal",
         "--",
@@ -120,6 +122,9 @@ def test_dry_run_writes_the_array_script_and_its_manifest_and_submits_nothing(tm
         f"--chdir={out}",
         "--export=ALL",
         "--cpus-per-task=2",
+        "--signal=B:USR1@600",
+        "--requeue",
+        "--open-mode=append",
         "--partition=cpu,long",
         "--time=1-12:00:00",
         "--mem=4G",
@@ -166,12 +171,16 @@ def test_submits_the_array_with_sbatch_and_prints_the_job_id(tmp_path, slurm_sta
     assert (folder / "job_id").read_text() == "4242\n"
     assert sorted(p.name for p in folder.iterdir()) == ["array.sbatch", "job_id", "manifest"]
     # no --workers: no limit on the tasks at once; one CPU per task by default
-    assert sbatch_lines(folder)[1:6] == [
+    assert sbatch_lines(folder)[1:9] == [
         "#SBATCH --array=1-4",
         f"#SBATCH --output={folder}/task-%A_%a.out",
         f"#SBATCH --chdir={out}",
         "#SBATCH --export=ALL",
         "#SBATCH --cpus-per-task=1",
+        # --signal-lead's default: USR1 to the batch shell 300 s before the limit, and a requeueable task
+        "#SBATCH --signal=B:USR1@300",
+        "#SBATCH --requeue",
+        "#SBATCH --open-mode=append",
     ]
 
 
@@ -258,7 +267,7 @@ def test_a_resubmission_holds_only_the_runs_not_done(tmp_path, fake_python, slur
     all_runs = (first / "manifest").read_text().splitlines()
     assert array_task(first, 1, fake, records).returncode == 0
     assert array_task(first, 4, fake, records, FAKE_EXIT="1").returncode == 1  # failed
-    # task 2 is cut off by its time limit: Slurm TERMs the whole task, which leaves a partial folder and no marker
+    # task 2 is cut off by its time limit: Slurm TERMs the whole task, and its run checkpoints and stops (no .done)
     cut = subprocess.Popen(
         ["bash", str(first / "array.sbatch")],
         start_new_session=True,
@@ -270,8 +279,9 @@ def test_a_resubmission_holds_only_the_runs_not_done(tmp_path, fake_python, slur
         assert time.monotonic() < deadline and cut.poll() is None, "task 2 never started"
         time.sleep(0.1)
     os.killpg(cut.pid, signal.SIGTERM)
-    cut.wait(timeout=30)
+    assert cut.wait(timeout=30) == 143
     [partial] = (out / "runs").glob(f"{ENV}__ppo__2__*")
+    assert (partial / "checkpoint.pt").exists() and not (out / "logs" / "ppo" / f"{ENV}__2.done").exists()
     # and task 3 never ran
     res = bench(*FOUR, "--out", str(out), "--slurm", env=env)
     assert res.returncode == 0, res.stderr
@@ -279,10 +289,15 @@ def test_a_resubmission_holds_only_the_runs_not_done(tmp_path, fake_python, slur
     [second] = [f for f in (out / "slurm").iterdir() if f != first]
     assert (second / "manifest").read_text().splitlines() == all_runs[1:]
     assert "#SBATCH --array=1-3" in sbatch_lines(second)
+    before = len(read_records(records))
     for i in (1, 2, 3):
         assert array_task(second, i, fake, records).returncode == 0
-    [redone] = (out / "runs").glob(f"{ENV}__ppo__2__*")  # the partial folder replaced, one folder per run
-    assert redone != partial
+    # the cut run went on from its checkpoint in its own folder; the failed one (no checkpoint) started afresh
+    assert list((out / "runs").glob(f"{ENV}__ppo__2__*")) == [partial] and not (partial / "checkpoint.pt").exists()
+    again = [r["argv"] for r in read_records(records)[before:] if r["event"] == "start"]
+    assert again[0] == [*manifest_commands(second)[0].split()[1:], "--resume", f"runs/{partial.name}"]
+    assert "--resume" not in again[1] + again[2]
+    assert len(list((out / "runs").glob(f"{ENV}__sac__2__*"))) == 1
     res = bench(*FOUR, "--out", str(out), "--slurm", env=env)
     assert res.returncode == 0 and res.stdout.startswith(
         f"benchmark.sh: nothing to submit: all 4 runs in {out} are done"
@@ -290,6 +305,64 @@ def test_a_resubmission_holds_only_the_runs_not_done(tmp_path, fake_python, slur
     assert len(list((out / "slurm").iterdir())) == 2 and len(calls.read_text().splitlines()) == 2
     # and the local sweep agrees: nothing to do
     assert "0 runs to do (4 already done)" in bench(*FOUR, "--out", str(out), env=env).stdout
+
+
+def test_the_time_limits_signal_checkpoints_the_run_and_the_task_requeues_itself(tmp_path, fake_python):
+    """--signal-lead's USR1, which Slurm sends to the batch shell alone: the task passes it on to its run as TERM, the
+    run checkpoints and stops, and the task calls `scontrol requeue <job>_<task>`; the requeued task resumes the run
+    from its checkpoint. A TERM (scancel, or the limit itself) stops the run the same way but requeues nothing."""
+    fake, records = fake_python
+    out, bin_dir = tmp_path / "sweep", tmp_path / "bin"
+    bin_dir.mkdir()
+    fake_tool(bin_dir, "scontrol", f'echo "$@" >> {bin_dir}/scontrol-calls; echo "$SLURM_RESTART_COUNT"\n')
+    assert bench(*FOUR, "--out", str(out), "--slurm", "--dry-run", env=fake_env(fake, records)).returncode == 0
+    folder = submission(out)
+    log = out / "logs" / "sac" / f"{ENV}__1.log"
+
+    def start_task(sleep):
+        env = dict(
+            without_slurm_settings(fake_env(fake, records, FAKE_SLEEP=sleep)),
+            PATH=f"{bin_dir}:{os.environ['PATH']}",
+            SLURM_ARRAY_JOB_ID="77",
+            SLURM_ARRAY_TASK_ID="3",
+        )
+        task = subprocess.Popen(
+            ["bash", str(folder / "array.sbatch")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+        )
+        n = len(read_records(records))
+        deadline = time.monotonic() + 60
+        while len(read_records(records)) <= n:  # the run has started (so the task's traps are set)
+            assert time.monotonic() < deadline and task.poll() is None, "the task's run never started"
+            time.sleep(0.1)
+        return task
+
+    task = start_task("60")
+    os.kill(task.pid, signal.SIGUSR1)  # B:USR1 signals the batch shell only, which the array script exec'd into
+    stdout, stderr = task.communicate(timeout=30)
+    assert task.returncode == 143, stdout + stderr
+    [stopped] = [r for r in read_records(records) if r["event"] == "stopped"]
+    assert stopped["signal"] == signal.SIGTERM
+    assert (bin_dir / "scontrol-calls").read_text() == "requeue 77_3\n"
+    note = (
+        "the time limit is near (--signal-lead): requeued as Slurm job 77_3, which resumes the run from its checkpoint"
+    )
+    assert f"[3/4] {note}" in stdout and log.read_text().splitlines()[-1] == f"# {note}"
+    [run] = (out / "runs").iterdir()
+    assert (run / "checkpoint.pt").exists() and not log.with_suffix(".done").exists()
+    # the requeued task: the same script again, resuming; this time stopped by a TERM (scancel): no requeue
+    task = start_task("60")
+    os.kill(task.pid, signal.SIGTERM)
+    stdout, _ = task.communicate(timeout=30)
+    assert task.returncode == 143 and "requeue" not in stdout
+    assert (bin_dir / "scontrol-calls").read_text() == "requeue 77_3\n"
+    resumed = [r for r in read_records(records) if r["event"] == "start"][1]
+    assert resumed["argv"][-2:] == ["--resume", f"runs/{run.name}"]
+    assert stdout.startswith(f"[3/4] resume sac {ENV} seed 1 from runs/{run.name}/checkpoint.pt\n")
+    # and a third start finishes the run in its folder
+    res = array_task(folder, 3, fake, records)
+    assert res.returncode == 0 and log.with_suffix(".done").exists() and list((out / "runs").iterdir()) == [run]
+    assert not (run / "checkpoint.pt").exists()
+    assert log.read_text().count("# resuming ") == 2
 
 
 def test_runs_still_queued_in_an_array_of_the_folder_are_not_started_again(tmp_path, slurm_stand_ins):
@@ -411,6 +484,25 @@ def test_without_sbatch_only_a_dry_run_works(tmp_path):
         ),
         (["--slurm", "--sbatch-args", "--arr=1-3"], "error: --sbatch-args cannot set --arr (--array): --slurm sets"),
         (["--slurm", "--sbatch-args", "--chdir=/"], "error: --sbatch-args cannot set --chdir (--chdir): --slurm sets"),
+        (
+            ["--slurm", "--sbatch-args", "--signal=B:TERM@60"],
+            "error: --sbatch-args cannot set --signal (--signal): --slurm sets it, as --signal-lead says",
+        ),
+        (["--signal-lead", "60"], "error: --signal-lead is an option of the Slurm jobs: it needs --slurm"),
+        (["--slurm", "--signal-lead", "5m"], "error: --signal-lead takes whole seconds from 0 (no signal) to 65535"),
+        (["--slurm", "--signal-lead", "65536"], "error: --signal-lead takes whole seconds from 0 (no signal) to 65535"),
+        (
+            ["--slurm", "--time", "5", "--signal-lead", "300"],
+            "error: --signal-lead 300 is not shorter than --time 5 (300 s): each task would be stopped at once",
+        ),
+        (
+            ["--slurm", "--time", "2:30", "--signal-lead", "150"],
+            "error: --signal-lead 150 is not shorter than --time 2:30",
+        ),
+        (["--slurm", "--time", "1:00:00", "--signal-lead", "3600"], "error: --signal-lead 3600 is not shorter than"),
+        (["--slurm", "--time", "0-1", "--signal-lead", "3600"], "error: --signal-lead 3600 is not shorter than"),
+        (["--slurm", "--time", "0-0:30", "--signal-lead", "1800"], "error: --signal-lead 1800 is not shorter than"),
+        (["--slurm", "--time", "0-0:0:9", "--signal-lead", "9"], "error: --signal-lead 9 is not shorter than"),
         (["--slurm", "--sbatch-args", "-o x.out"], "error: --sbatch-args takes long sbatch options of one word each"),
         (["--slurm", "--sbatch-args", "-Ha1-9"], "error: --sbatch-args takes long sbatch options of one word each"),
         (
@@ -428,6 +520,27 @@ def test_bad_slurm_input_gives_one_error_line(tmp_path, args, message):
     assert res.returncode == 2
     assert res.stderr.count("\n") == 1 and res.stderr.startswith(message), res.stderr
     assert not (tmp_path / "sweep").exists()
+
+
+@pytest.mark.parametrize(
+    "time_limit, lead, line",
+    [
+        ("2:30", "149", "#SBATCH --signal=B:USR1@149"),
+        ("08:00:00", "0300", "#SBATCH --signal=B:USR1@300"),
+        ("0-0:0:10", "9", "#SBATCH --signal=B:USR1@9"),
+        ("1-00:00:00", "65535", "#SBATCH --signal=B:USR1@65535"),
+        ("UNLIMITED", "600", "#SBATCH --signal=B:USR1@600"),
+        ("10", "0", None),  # no signal, no requeue
+    ],
+)
+def test_the_signal_lead_goes_to_the_array_script(tmp_path, time_limit, lead, line):
+    res = bench(*FOUR, "--out", str(tmp_path), "--slurm", "--dry-run", "--time", time_limit, "--signal-lead", lead)
+    assert res.returncode == 0, res.stderr
+    options = sbatch_lines(submission(tmp_path))
+    if line is None:
+        assert not [o for o in options if "--signal" in o or "requeue" in o or "open-mode" in o]
+    else:
+        assert options[6:9] == [line, "#SBATCH --requeue", "#SBATCH --open-mode=append"]
 
 
 @pytest.mark.parametrize("name", ["my sweep", "sweep#1", "100%", "it's"])
@@ -488,13 +601,15 @@ def free_port():
         return s.getsockname()[1]
 
 
+# cred_expire (default 120 s) is also how long a requeued job waits before it may start again, and the scheduler
+# passes (60 s and 30 s) when it starts then: the requeue test's wait, cut from about 2.5 minutes to about 12 s
 SLURM_CONF = """ClusterName=benchmark-test
 SlurmctldHost=localhost
 SlurmctldPort={ctld_port}
 SlurmdPort={slurmd_port}
 SlurmUser=root
 AuthType=auth/munge
-AuthInfo=socket={d}/munge/munge.sock
+AuthInfo=socket={d}/munge/munge.sock,cred_expire=10
 StateSaveLocation={d}/state
 SlurmdSpoolDir={d}/spool
 SlurmctldPidFile={d}/slurmctld.pid
@@ -510,6 +625,7 @@ SelectTypeParameters=CR_CPU
 MpiDefault=none
 ReturnToService=2
 MinJobAge=600
+SchedulerParameters=sched_interval=2,bf_interval=1
 NodeName=localhost NodeAddr=127.0.0.1 CPUs={cpus} RealMemory=1000 State=UNKNOWN
 PartitionName=test Nodes=localhost Default=YES MaxTime=INFINITE State=UP
 """
@@ -682,3 +798,48 @@ def test_a_sweep_runs_as_a_job_array_on_a_real_slurm(slurm, tmp_path):
         assert base.with_suffix(".failed").read_text() == "1\n"
         assert base.with_suffix(".log").read_text().splitlines()[-1].startswith("error: ")
     assert sorted(p.name for p in (out / "runs").iterdir()) == finished  # the finished runs were not touched
+
+
+@pytest.mark.slurm
+def test_a_task_at_its_time_limit_checkpoints_is_requeued_and_resumes_on_a_real_slurm(slurm, tmp_path):
+    """--time 1 (Slurm's least) with --signal-lead 10: Slurm sends USR1 20 to 50 s into each start (it checks every
+    30 s), so a start trains for at most about 45 s, and this run (60 s of training on 2 idle cores here, longer
+    under load) is cut at least once: it checkpoints, the task requeues itself, and the requeued task resumes it,
+    until it finishes with .done, each step logged once."""
+    out, budget = tmp_path / "sweep", 30000
+    flags = (
+        "-- --num-steps 200 --minibatch-size 50 --buffer-size 400 --update-epochs 2 --num-action-samples 2 "
+        "--hidden-size 64 --eval-every 5000 --eval-episodes 1 --checkpoint-every 200"
+    ).split()
+    options = ["--algos", "ppo_plus", "--envs", "Hopper-v5", "--seeds", "1", "--total-timesteps", str(budget)]
+    job, printed = submit(slurm, *options, "--out", str(out), "--slurm", "--time", "1", "--signal-lead", "10", *flags)
+    folder = submission(out, job)
+    assert "#SBATCH --signal=B:USR1@10" in sbatch_lines(folder)
+    assert wait_for_array(job, slurm, timeout=900) == {1: ("COMPLETED", "0:0")}, printed
+    shown = subprocess.run(["scontrol", "-o", "show", "job", job], capture_output=True, text=True, env=slurm).stdout
+    restarts = int(re.search(r"\bRestarts=(\d+)", shown).group(1))
+    assert restarts >= 1, "the run finished before the time limit's signal: give it a larger budget"
+    [run] = (out / "runs").iterdir()
+    base = out / "logs" / "ppo_plus" / "Hopper-v5__1"
+    assert base.with_suffix(".done").read_text() == manifest_commands(folder)[0] + "\n"
+    assert not (run / "checkpoint.pt").exists()
+    log = base.with_suffix(".log").read_text().splitlines()
+    # each start but the last was stopped by the signal and requeued, and each start but the first resumed
+    stops = [int(ln.split()[5].rstrip(":")) for ln in log if ln.startswith("stopped by SIGTERM at step ")]
+    requeued = [
+        ln for ln in log if ln.startswith(f"# the time limit is near (--signal-lead): requeued as Slurm job {job}_1")
+    ]
+    resumes = [int(ln.split()[-1]) for ln in log if ln.startswith(f"resuming runs/{run.name} at step ")]
+    assert len(stops) == len(requeued) == len(resumes) == restarts and stops == resumes
+    assert (
+        sum(ln.startswith(f"# resuming runs/{run.name} in {out} on localhost, Slurm job {job}_1 ") for ln in log)
+        == restarts
+    )
+    assert stops == sorted(stops) and 0 < stops[0] and stops[-1] < budget
+    # the tensorboard events, as tensorboard reads them: each evaluation and each update's step exactly once
+    scalars = read_scalars(run)
+    assert [step for step, _ in scalars["eval/episodic_return"]] == list(range(5000, budget + 1, 5000))
+    assert [step for step, _ in scalars["losses/policy_loss"]] == list(range(200, budget + 1, 200))
+    task_out = (folder / f"task-{job}_1.out").read_text()  # appended to by every start
+    assert task_out.count("resume ppo_plus Hopper-v5 seed 1 from") == restarts
+    assert task_out.splitlines()[-1].startswith("[1/1] done  ppo_plus Hopper-v5 seed 1")
