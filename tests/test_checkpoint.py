@@ -136,12 +136,13 @@ def test_a_run_stopped_by_sigterm_and_resumed_logs_what_the_uninterrupted_run_lo
 def test_a_run_killed_with_sigkill_resumes_from_its_last_checkpoint(name, tmp_path, tmp_path_factory, monkeypatch):
     expected = reference(name, tmp_path_factory)
     proc = start(name, tmp_path)
-    run_dir = wait_for_checkpoint(proc, tmp_path)
-    time.sleep(random.Random(name).uniform(0.0, 0.5))  # somewhere in the next update, events logged past it
-    proc.kill()
+    for line in proc.stdout:  # killed as it logs step 600: past the checkpoint at 400, before the end
+        if line.startswith("global_step=600 "):
+            proc.kill()
+            break
     proc.communicate(timeout=60)
-    if proc.returncode == 0:
-        pytest.fail("the run finished before it could be killed: give it a larger budget")
+    assert proc.returncode == -signal.SIGKILL
+    run_dir = run_dir_of(tmp_path)
     saved_step = torch.load(f"{run_dir}/checkpoint.pt", weights_only=True)["global_step"]
 
     steps = resume_in_process(name, run_dir, monkeypatch)
