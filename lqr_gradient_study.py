@@ -89,6 +89,13 @@ class Args:
     """actions drawn per state by the score-function estimator (>= 2, leave-one-out baseline)"""
     eval_chunk: int = 1000
     """states per chunk when evaluating the critics' gradients (bounds memory)"""
+    benchmark_td_update: bool = False
+    """instead of the study: time one TD update of the whole ensemble at --hidden-size for each of --dims, the
+    reference update and the fast one interleaved, and print the mean ms of each (docs/lqr.md)"""
+    benchmark_updates: int = 50
+    """--benchmark-td-update: timed updates per measurement (after 5 warm-up updates)"""
+    benchmark_repeats: int = 3
+    """--benchmark-td-update: measurements of each update, interleaved (old, new, old, new, ...)"""
 
 
 # --quick: the smoke-test scale; parse_args puts it under the command line, so explicit flags win.
@@ -104,6 +111,8 @@ POSITIVE_FIELDS = (
     "hidden_size",
     "threads",
     "eval_chunk",
+    "benchmark_updates",
+    "benchmark_repeats",
 )
 
 
@@ -202,7 +211,8 @@ class ReplayBuffer:
         """One minibatch per group (run, configuration), uniform over that group's window."""
         windows = torch.clamp(group_windows, max=self.size)
         offsets = (torch.rand(len(group_runs), batch_size, generator=generator) * windows[:, None]).long()
-        rows = self.data[group_runs[:, None], (self.ptr - 1 - offsets) % self.capacity]
+        flat = group_runs[:, None] * self.capacity + (self.ptr - 1 - offsets) % self.capacity
+        rows = self.data.view(-1, self.data.shape[-1]).index_select(0, flat.flatten()).view(*flat.shape, -1)
         n, m = self.n, self.m
         return rows[..., :n], rows[..., n : n + m], rows[..., n + m], rows[..., n + m + 1 :]
 
@@ -377,6 +387,122 @@ def exact_critic(sys: LQRSystem, K: np.ndarray, sigma: float, gamma: float, rewa
     return critic
 
 
+# ---------------------------------------------------------------- one TD update of the whole ensemble
+# The study's hot loop: every iteration runs td_updates_per_iter of these. td_update computes the gradient autograd
+# computes through BatchedCritic.forward, to float rounding (td_update_autograd, the update as it was first written,
+# is kept as its reference and tested against it), but by hand: one pass over the [models, batch, hidden]
+# activations per elementwise step, in place and into a reused workspace, no autograd graph, no torch.where over the
+# activations, and the fused Adam of torch.optim. Speed: docs/lqr.md.
+LN_EPS = 1e-5  # torch.nn.functional.layer_norm's default eps
+
+
+def td_update_autograd(critic, optimizer, buffer, group_runs, group_windows, min_target, K_groups, args, gen):
+    """One TD update of every critic, the reference: a minibatch per group (run, configuration) from its window,
+    a' ~ π(s') and the targets under no-grad, then autograd through BatchedCritic.forward and optimizer.step().
+    K_groups [G, m, n]: each group's gain. Returns the loss (sum over models of the mean squared TD error)."""
+    G, C = len(group_runs), args.num_critics
+    per_model = lambda x: x.repeat_interleave(C, dim=0)  # noqa: E731  [G, ...] -> [G*C, ...]
+    bs, ba, br, bs2 = buffer.sample(group_runs, group_windows, args.batch_size, gen)
+    with torch.no_grad():
+        ba2 = bs2 @ K_groups.transpose(-1, -2) + args.sigma * torch.randn(ba.shape, generator=gen)
+        q_next = critic(per_model(bs2), per_model(ba2)).view(G, C, -1)
+        y = td_targets(br, q_next, args.gamma, min_target)
+    q = critic(per_model(bs), per_model(ba)).view(G, C, -1)
+    loss = ((q - y) ** 2).mean(-1).sum()  # independent critics: per-model losses summed
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return loss.detach()
+
+
+def _scratch(ws: dict | None, key, shape):
+    """The buffer `key` of the workspace ws, (re)allocated when its shape changes; None (allocate) without ws.
+    Writing into the same memory every update instead of into fresh allocations saved up to 30 % of td_update."""
+    if ws is None:
+        return None
+    if key not in ws or ws[key].shape != shape:
+        ws[key] = torch.empty(shape)
+    return ws[key]
+
+
+def critic_forward(critic: "BatchedCritic", x, saved: list | None = None, ws: dict | None = None):
+    """BatchedCritic.forward(s, a) by hand on x = [s, a] ([num_models, N, in]) -> Q [num_models, N], in place and
+    into the buffers of ws (a dict; see _scratch) where it can. LayerNorm with the biased variance and eps of torch's;
+    it is switched off per model without a torch.where over the activations: mean = 0, rstd = 1, gain = 1, bias = 0
+    there, so those models see the pre-activation itself, bit for bit. `saved` (a list) receives what
+    critic_backward needs."""
+    ln = critic.layernorm[:, None, None]
+    h = x
+    for i in range(2):
+        shape = (*h.shape[:-1], critic.weights[i].shape[-1])
+        a = torch.baddbmm(critic.biases[i], h, critic.weights[i], out=_scratch(ws, ("a", i), shape))
+        xhat = a.sub_(torch.where(ln, a.mean(-1, keepdim=True), 0.0))
+        var = torch.linalg.vector_norm(xhat, dim=-1, keepdim=True).square_().div_(xhat.shape[-1])
+        rstd = torch.where(ln, var.add_(LN_EPS).rsqrt_(), 1.0)
+        xhat.mul_(rstd)
+        gain, bias = torch.where(ln, critic.ln_gain[i], 1.0), torch.where(ln, critic.ln_bias[i], 0.0)
+        y = torch.addcmul(bias, xhat, gain, out=_scratch(ws, ("y", i), shape)).tanh_()
+        if saved is not None:
+            saved.append((h, xhat, rstd, gain, y))
+        h = y
+    if saved is not None:
+        saved.append(h)
+    return torch.baddbmm(critic.biases[2], h, critic.weights[2]).squeeze(-1)
+
+
+def critic_backward(critic: "BatchedCritic", saved: list, dq, ws: dict | None = None) -> dict:
+    """The gradient of Σ dq·Q w.r.t. every parameter of the critic (dq [num_models, N]), from critic_forward's `saved`
+    (which it overwrites), into the buffers of ws where it can: the backward of Linear, tanh (∂p = ∂y (1 - y²)), gain
+    and bias, and LayerNorm (∂a = rstd (g∂p - mean(g∂p) - x̂ mean(g∂p x̂)), means over the units, as bmm with
+    gain / units). Models without LayerNorm get ∂a = ∂p and zero gradients of gain and bias, as through the
+    torch.where of BatchedCritic.forward. Returns {parameter: gradient}."""
+    ln = critic.layernorm[:, None, None]
+    *layers, h = saved
+    dq = dq.unsqueeze(-1)
+    grads = {critic.weights[2]: torch.bmm(h.transpose(1, 2), dq), critic.biases[2]: dq.sum(1, keepdim=True)}
+    # an outer product: a broadcast multiply, not a bmm with k = 1
+    dh = torch.mul(dq, critic.weights[2].transpose(1, 2), out=_scratch(ws, ("dh", 1), h.shape))
+    d_gain, d_bias = [None, None], [None, None]
+    for i in (1, 0):
+        h_in, xhat, rstd, gain, y = layers[i]
+        dp = torch.ops.aten.tanh_backward.grad_input(dh, y, grad_input=dh)
+        dp_xhat = torch.mul(dp, xhat, out=y)  # y is not needed any more
+        d_bias[i] = torch.where(ln, dp.sum(1, keepdim=True), 0.0)
+        d_gain[i] = torch.where(ln, dp_xhat.sum(1, keepdim=True), 0.0)
+        unit_mean = gain.transpose(1, 2) / gain.shape[-1]
+        c1 = torch.where(ln, torch.bmm(dp, unit_mean), 0.0)
+        c2 = torch.where(ln, torch.bmm(dp_xhat, unit_mean), 0.0)
+        da = torch.addcmul(c1.neg_(), dp, gain, out=dp).addcmul_(xhat, c2, value=-1.0).mul_(rstd)
+        weight = critic.weights[i]
+        grads[weight] = torch.bmm(h_in.transpose(1, 2), da, out=_scratch(ws, ("dW", i), weight.shape))
+        grads[critic.biases[i]] = da.sum(1, keepdim=True)
+        if i:
+            dh = torch.bmm(da, weight.transpose(1, 2), out=_scratch(ws, ("dh", 0), h_in.shape))
+    grads[critic.ln_gain], grads[critic.ln_bias] = torch.stack(d_gain), torch.stack(d_bias)
+    return grads
+
+
+@torch.no_grad()
+def td_update(critic, optimizer, buffer, group_runs, group_windows, min_target, K_groups, args, gen):
+    """One TD update of every critic: the same minibatch, a', targets, loss and gradient as td_update_autograd
+    (the same draws from `gen`, in the same order), with the gradient from critic_backward, and the activations in a
+    workspace kept on the critic (the targets' pass uses it before the critics' pass; the weights' .grad are buffers
+    of it, overwritten by the next update). Returns the loss."""
+    G, C = len(group_runs), args.num_critics
+    ws = critic.__dict__.setdefault("td_workspace", {})
+    bs, ba, br, bs2 = buffer.sample(group_runs, group_windows, args.batch_size, gen)
+    ba2 = bs2 @ K_groups.transpose(-1, -2) + args.sigma * torch.randn(ba.shape, generator=gen)
+    per_model = lambda s, a: torch.cat([s, a], -1)[:, None].expand(G, C, *s.shape[1:-1], -1).flatten(0, 1)  # noqa: E731
+    y = td_targets(br, critic_forward(critic, per_model(bs2, ba2), ws=ws).view(G, C, -1), args.gamma, min_target)
+    saved = []
+    error = critic_forward(critic, per_model(bs, ba), saved, ws) - y.flatten(0, 1)
+    grads = critic_backward(critic, saved, error * (2.0 / error.shape[-1]), ws)
+    for p in critic.parameters():
+        p.grad = grads[p]
+    optimizer.step()
+    return error.square().mean(-1).sum()
+
+
 # ---------------------------------------------------------------- the math of the critics' gradients
 def td_targets(rewards, q_next, gamma: float, min_target):
     """PPO+ critic targets without target network (Algorithm 1, line 12, computed under no-grad with
@@ -540,16 +666,14 @@ def plot_figure3(rows, args: Args, path: str):
 def study_dimension(args: Args, n: int) -> list:
     """All runs and configurations of one state dimension, trained as one batched ensemble
     (Appendix E protocol). Returns CSV rows (dicts)."""
-    m, R, C = action_dim(n), args.num_runs, args.num_critics
+    m, R = action_dim(n), args.num_runs
     rng = np.random.default_rng([args.seed, n])
     gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
     systems = [make_system(n, [args.seed, n, run], args.open_loop_radius, args.process_noise) for run in range(R)]
     K = np.zeros((R, m, n))  # K = 0 is stabilising: spectral_radius(A) < 1/√γ
     critic, group_runs, group_windows, min_target = make_ensemble(args, n, gen)
-    G = len(group_runs)
-    optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, fused=True)
     buffer = ReplayBuffer(R, args.buffer_size, n, m)
-    per_model = lambda x: x.repeat_interleave(C, dim=0)  # noqa: E731  [G, ...] -> [G*C, ...]
     rows = []
     for it in range(args.total_interactions // args.interactions_per_iter):
         # Appendix E: interactions_per_iter on-policy interactions of the shared policy K ...
@@ -558,22 +682,73 @@ def study_dimension(args: Args, n: int) -> list:
         K_groups = torch.as_tensor(K, dtype=torch.float32)[group_runs]
         # ... then td_updates_per_iter TD updates of every critic (each configuration from its window).
         for _ in range(args.td_updates_per_iter):
-            bs, ba, br, bs2 = buffer.sample(group_runs, group_windows, args.batch_size, gen)
-            with torch.no_grad():
-                ba2 = bs2 @ K_groups.transpose(-1, -2) + args.sigma * torch.randn(ba.shape, generator=gen)
-                q_next = critic(per_model(bs2), per_model(ba2)).view(G, C, -1)
-                y = td_targets(br, q_next, args.gamma, min_target)
-            q = critic(per_model(bs), per_model(ba)).view(G, C, -1)
-            loss = ((q - y) ** 2).mean(-1).sum()  # independent critics: per-model losses summed
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
+            td_update(critic, optimizer, buffer, group_runs, group_windows, min_target, K_groups, args, gen)
         interactions = (it + 1) * args.interactions_per_iter
         if interactions % args.eval_every == 0:  # Figure 3: evaluated every eval_every interactions
             rows += evaluate(args, n, interactions, critic, systems, K, s, group_runs, gen)
         # The shared policy improves by the documented step; every configuration sees the same states.
         K = np.stack([gain_step(sys, k, args.gamma, args.gain_step) for sys, k in zip(systems, K)])
     return rows
+
+
+def benchmark_td_update(args: Args) -> dict:
+    """--benchmark-td-update: the mean ms of one TD update of the whole ensemble (num_runs x configs x num_critics
+    critics, minibatch batch_size, width hidden_size) for each of --dims, with the threads and deterministic
+    algorithms of the study, on a full replay buffer of real rollouts. "old" is td_update_autograd with
+    torch.optim.Adam and the NaN fill of new tensors that deterministic algorithms turn on (the study before the
+    speed-up), "old, no fill" the same without that fill, "new" td_update with fused Adam (the study now); each on its
+    own copy of one ensemble, interleaved (old, old no fill, new, old, ...) benchmark_repeats times, each measurement
+    benchmark_updates updates after 5 warm-up ones. Prints and returns {(n, variant): [ms per measurement]}."""
+    variants = {
+        "old": (td_update_autograd, dict(), True),
+        "old, no fill": (td_update_autograd, dict(), False),
+        "new": (td_update, dict(fused=True), False),
+    }
+    fill_before, times = torch.utils.deterministic.fill_uninitialized_memory, {}
+    omp = [f"{k}={os.environ[k]}" for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT") if k in os.environ]
+    print(
+        f"one TD update, {args.num_runs} runs x {len(args.configs)} configurations x {args.num_critics} critics, "
+        f"minibatch {args.batch_size}, width {args.hidden_size}, {torch.get_num_threads()} torch threads"
+        + "".join(f", {s}" for s in omp)
+        + "; load average "
+        + " ".join(f"{x:.2f}" for x in os.getloadavg())
+    )
+    for n in args.dims:
+        m, R = action_dim(n), args.num_runs
+        rng = np.random.default_rng([args.seed, n])
+        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        systems = [make_system(n, [args.seed, n, run], args.open_loop_radius, args.process_noise) for run in range(R)]
+        buffer = ReplayBuffer(R, args.buffer_size, n, m)
+        s, a, cost, s2 = collect_rollout(systems, np.zeros((R, m, n)), args.sigma, args.gamma, args.buffer_size, rng)
+        buffer.add(s, a, -args.reward_scale * cost, s2)
+        critic, group_runs, group_windows, min_target = make_ensemble(args, n, gen)
+        K_groups = torch.zeros(len(group_runs), m, n)
+        state = {}
+        for name, (_, adam, _) in variants.items():
+            clone = BatchedCritic(len(critic.layernorm), n + m, args.hidden_size, critic.layernorm)
+            clone.load_state_dict(critic.state_dict())
+            state[name] = (clone, torch.optim.Adam(clone.parameters(), lr=args.learning_rate, **adam))
+        for _ in range(args.benchmark_repeats):
+            for name, (update, _, fill) in variants.items():
+                torch.utils.deterministic.fill_uninitialized_memory = fill
+                run = lambda k: [  # noqa: E731
+                    update(*state[name], buffer, group_runs, group_windows, min_target, K_groups, args, gen)
+                    for _ in range(k)
+                ]
+                run(5)
+                start = time.perf_counter()
+                run(args.benchmark_updates)
+                times.setdefault((n, name), []).append(1e3 * (time.perf_counter() - start) / args.benchmark_updates)
+        torch.utils.deterministic.fill_uninitialized_memory = fill_before
+        for name in variants:
+            ms = times[(n, name)]
+            print(
+                f"{n:>3}D {name:<13} {np.mean(ms):8.2f} ms per update, min {min(ms):7.2f}  (old / this: "
+                f"{np.mean(times[(n, 'old')]) / np.mean(ms):.2f}; repeats {', '.join(f'{t:.1f}' for t in ms)})",
+                flush=True,
+            )
+    print("load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+    return times
 
 
 def main(argv=None):
@@ -583,6 +758,11 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     torch.use_deterministic_algorithms(args.torch_deterministic)
+    # Deterministic algorithms also fill every new tensor with NaN, a debugging aid for ops that read memory they did
+    # not write (none here does); it cost the TD update 8-27 % of its time (docs/lqr.md).
+    torch.utils.deterministic.fill_uninitialized_memory = False
+    if args.benchmark_td_update:
+        return benchmark_td_update(args)
     os.makedirs(args.results_dir, exist_ok=True)
     start, rows = time.time(), []
     for n in args.dims:

@@ -386,3 +386,42 @@ def test_trained_off_policy_critics_point_along_the_true_gradient():
     for r in last:
         assert r["cosine"] > (0.98 if r["estimator"] == "pathwise" else 0.9), r
         assert r["relative_error"] < (0.25 if r["estimator"] == "pathwise" else 0.5), r
+
+
+def test_fast_td_update_equals_the_autograd_reference():
+    """td_update (hand-written backward into a reused workspace, fused Adam) is the same update as td_update_autograd
+    (autograd through BatchedCritic.forward, torch.optim.Adam): on the same minibatches (same generator), after each of
+    3 updates the same loss, gradients, parameters and Adam state, to float tolerance, for all four configurations
+    (min-target's shared bootstrap and no-layernorm's switched-off LayerNorm included)."""
+    n = 3
+    args = small_args(dims=(n,), hidden_size=16, batch_size=48, interactions_per_iter=500, buffer_size=1500)
+    systems = [lqr.make_system(n, [4, n, run]) for run in range(args.num_runs)]
+    m, rng = lqr.action_dim(n), np.random.default_rng(8)
+    K = np.stack([lqr.gain_step(s, np.zeros((m, n)), args.gamma, 0.5) for s in systems])
+    buffer = lqr.ReplayBuffer(args.num_runs, args.buffer_size, n, m)
+    for _ in range(2):  # the on-policy window (500) is then a strict part of the off-policy one (1000)
+        s, a, cost, s2 = lqr.collect_rollout(systems, K, args.sigma, args.gamma, args.interactions_per_iter, rng)
+        buffer.add(s, a, -args.reward_scale * cost, s2)
+    critic, group_runs, windows, min_target = lqr.make_ensemble(args, n, torch.Generator().manual_seed(9))
+    assert min_target.any() and not critic.layernorm.all()
+    ref_critic = lqr.BatchedCritic(len(critic.layernorm), n + m, args.hidden_size, critic.layernorm)
+    ref_critic.load_state_dict(critic.state_dict())
+    ref_opt = torch.optim.Adam(ref_critic.parameters(), lr=args.learning_rate)
+    fast_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, fused=True)
+    K_groups = torch.as_tensor(K, dtype=torch.float32)[group_runs]
+    for step in range(3):
+        batch = (buffer, group_runs, windows, min_target, K_groups, args)
+        ref_loss = lqr.td_update_autograd(ref_critic, ref_opt, *batch, torch.Generator().manual_seed(step))
+        fast_loss = lqr.td_update(critic, fast_opt, *batch, torch.Generator().manual_seed(step))
+        torch.testing.assert_close(fast_loss, ref_loss, rtol=1e-5, atol=0)
+        for (name, p_ref), p in zip(ref_critic.named_parameters(), critic.parameters()):
+            scale = p_ref.grad.abs().max()
+            torch.testing.assert_close(p.grad, p_ref.grad, rtol=1e-4, atol=1e-5 * scale, msg=f"{name} gradient")
+            torch.testing.assert_close(p, p_ref, rtol=0, atol=1e-6, msg=f"{name} after update {step + 1}")
+            for key in ("exp_avg", "exp_avg_sq", "step"):
+                ref_state = ref_opt.state[p_ref][key]
+                torch.testing.assert_close(fast_opt.state[p][key], ref_state, rtol=1e-4, atol=1e-5 * ref_state.max())
+    # the no-layernorm models' gain and bias get no gradient and stay at their initial values, in both
+    plain = ~critic.layernorm
+    assert (critic.ln_gain.grad[:, plain] == 0).all() and (critic.ln_gain[:, plain] == 1).all()
+    assert (critic.ln_bias.grad[:, plain] == 0).all() and (critic.ln_bias[:, plain] == 0).all()
