@@ -4,6 +4,7 @@
 import csv
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, replace
 from types import SimpleNamespace
@@ -12,6 +13,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.transforms  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.linalg  # noqa: E402
 import torch  # noqa: E402
@@ -22,6 +24,8 @@ CONFIGS = ("off-policy", "on-policy", "min-target", "no-layernorm")
 ESTIMATORS = ("pathwise", "score")
 CSV_NAME = "lqr_gradient_study.csv"
 FIGURE_NAME = "figure3_lqr_cosine.png"
+SUMMARY_NAME = "figure3_summary.md"
+BOOTSTRAP_RESAMPLES = 10000
 CSV_COLUMNS = (
     "dimension",
     "configuration",
@@ -45,7 +49,12 @@ class Args:
     threads: int = 2
     """torch.set_num_threads (the reference machine has 2 cores)"""
     results_dir: str = "results/lqr_gradient_study"
-    """folder that receives the CSV and the Figure 3 style PNG"""
+    """folder that receives the CSV, the Figure 3 style PNG and its markdown summary"""
+    plot_csv: tuple[str, ...] = ()
+    """instead of the study: redraw the figure and the summary from these CSVs of earlier runs (rows concatenated, e.g.
+    one CSV per dimension) into --results-dir, without training. Dimensions, configurations, runs and interactions are
+    read from the rows; the CSV does not store the width or the TD updates per iteration, so the title takes them from
+    --hidden-size and --td-updates-per-iter (or --quick): give those the run used"""
     quick: bool = False
     """smoke-test scale (about a minute on 2 cores): 2 runs, 40000 interactions, 500 TD updates per iteration,
     width 64 (QUICK_OVERRIDES); flags given explicitly win"""
@@ -628,38 +637,288 @@ def write_csv(rows, path: str):
             writer.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in row.items()})
 
 
-def plot_figure3(rows, args: Args, path: str):
-    """Figure 3 style: one panel per dimension, box plot of the cosine per configuration
-    (pathwise estimator filled, score-function estimator hatched)."""
-    fig, axes = plt.subplots(1, len(args.dims), figsize=(4.5 * len(args.dims), 4), squeeze=False)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, n in zip(axes[0], args.dims):
-        for e, estimator in enumerate(ESTIMATORS):
-            data = [
-                [r["cosine"] for r in rows if (r["dimension"], r["configuration"], r["estimator"]) == (n, c, estimator)]
-                for c in args.configs
-            ]
-            box = ax.boxplot(
-                data,
-                positions=np.arange(len(args.configs)) + (e - 0.5) * 0.38,
-                widths=0.34,
-                patch_artist=True,
-                showfliers=False,
+def read_csv(paths) -> list:
+    """The rows of one or more study CSVs (e.g. one per dimension) concatenated, typed as evaluate() returns them.
+    Uses the columns dimension, configuration, run, interactions, critic, estimator and cosine (relative_error is kept
+    if present); refuses a missing column, a missing file and a row (all of those but cosine) found twice."""
+    required, rows, seen = CSV_COLUMNS[:7], [], {}
+    for path in paths:
+        if not os.path.isfile(path):
+            raise SystemExit(f"error: no such CSV {path}")
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            missing = [c for c in required if c not in (reader.fieldnames or ())]
+            if missing:
+                raise SystemExit(f"error: {path} lacks the column(s) {', '.join(missing)}")
+            for raw in reader:
+                row = {c: raw[c] for c in CSV_COLUMNS if c in raw}
+                for c in ("dimension", "run", "interactions", "critic"):
+                    row[c] = int(row[c])
+                for c in ("cosine", "relative_error"):
+                    if c in row:
+                        row[c] = float(row[c])
+                key = tuple(row[c] for c in required[:-1])
+                if key in seen:
+                    raise SystemExit(f"error: {path} repeats a row of {seen[key]}: {dict(zip(required, key))}")
+                seen[key] = path
+                rows.append(row)
+    if not rows:
+        raise SystemExit(f"error: no rows in {', '.join(paths)}")
+    return rows
+
+
+def dimensions_and_configs(rows):
+    """The dimensions in the rows (ascending) and their configurations (in CONFIGS order)."""
+    present = {r["configuration"] for r in rows}
+    return sorted({r["dimension"] for r in rows}), [c for c in CONFIGS if c in present] + sorted(present - set(CONFIGS))
+
+
+def cosines_after_first(rows, n: int, config: str, estimator: str = "pathwise") -> dict:
+    """{run: the cosines of all its critics at its evaluations after the first}: the first evaluation (after only
+    eval_every interactions) is left out. A run evaluated once has no entry."""
+    by_run = {}
+    for r in rows:
+        if (r["dimension"], r["configuration"], r["estimator"]) == (n, config, estimator):
+            by_run.setdefault(r["run"], []).append((r["interactions"], r["cosine"]))
+    out = {}
+    for run, evals in sorted(by_run.items()):
+        first = min(i for i, _ in evals)
+        if later := [c for i, c in evals if i > first]:
+            out[run] = later
+    return out
+
+
+def run_means(rows, n: int, config: str, estimator: str = "pathwise") -> np.ndarray:
+    """Each run's mean cosine over its critics and its evaluations after the first, runs in ascending order."""
+    return np.array([np.mean(v) for v in cosines_after_first(rows, n, config, estimator).values()])
+
+
+def bootstrap_ci(values, num_resamples: int = BOOTSTRAP_RESAMPLES, level: float = 0.95, seed: int = 0):
+    """(mean, low, high): the mean of values (one per run) and its percentile bootstrap CI, num_resamples resamples of
+    the values with replacement from numpy default_rng(seed). low = high = NaN below two values, all NaN for none."""
+    values = np.asarray(values, dtype=float)
+    if len(values) == 0:
+        return math.nan, math.nan, math.nan
+    if len(values) < 2:
+        return float(values.mean()), math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    means = values[rng.integers(0, len(values), size=(num_resamples, len(values)))].mean(axis=1)
+    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(values.mean()), float(low), float(high)
+
+
+def summarize(rows) -> dict:
+    """{(dimension, configuration): {estimator: dict(mean, low, high, runs), "evaluations": [interactions used]}}:
+    per estimator in the rows, the mean over runs of run_means and its 95 % bootstrap CI."""
+    dims, configs = dimensions_and_configs(rows)
+    estimators = [e for e in ESTIMATORS if any(r["estimator"] == e for r in rows)]
+    stats = {}
+    for n in dims:
+        for config in configs:
+            cell_rows = [r for r in rows if (r["dimension"], r["configuration"]) == (n, config)]
+            if not cell_rows:
+                continue
+            cell = dict(evaluations=sorted({r["interactions"] for r in cell_rows})[1:])
+            for e in estimators:
+                means = run_means(cell_rows, n, config, e)
+                cell[e] = dict(zip(("mean", "low", "high"), bootstrap_ci(means)), runs=len(means))
+            stats[(n, config)] = cell
+    return stats
+
+
+def study_budget(rows, args: Args) -> dict:
+    """What the runs cost: runs and interactions per dimension from the rows (distinct run ids, last evaluation); TD
+    updates per iteration and width from args (not stored in the CSV)."""
+    dims, _ = dimensions_and_configs(rows)
+    return dict(
+        td_updates_per_iter=args.td_updates_per_iter,
+        hidden_size=args.hidden_size,
+        runs={n: len({r["run"] for r in rows if r["dimension"] == n}) for n in dims},
+        interactions={n: max(r["interactions"] for r in rows if r["dimension"] == n) for n in dims},
+    )
+
+
+def _per_dimension(values: dict) -> str:
+    """'10' when every dimension has the same value, else '10 (8D) / 5 (16D)'."""
+    if len(set(values.values())) == 1:
+        return f"{next(iter(values.values())):,}"
+    return " / ".join(f"{v:,} ({n}D)" for n, v in values.items())
+
+
+def budget_text(budget: dict) -> str:
+    return (
+        f"{budget['td_updates_per_iter']:,} TD updates per iteration, width {budget['hidden_size']}, "
+        f"{_per_dimension(budget['runs'])} runs, {_per_dimension(budget['interactions'])} interactions"
+    )
+
+
+def _ci_text(cell) -> str:
+    if cell is None or math.isnan(cell["mean"]):
+        return "n/a"
+    ci = "CI n/a" if math.isnan(cell["low"]) else f"{cell['low']:.3f}, {cell['high']:.3f}"
+    return f"{cell['mean']:.3f} [{ci}]"
+
+
+def summary_markdown(stats: dict, budget: dict) -> str:
+    """The summary as markdown: per dimension and configuration the pathwise mean cosine with its 95 % CI (the
+    headline), the score-function one if the rows have it, and per dimension min-target against off-policy."""
+    dims = sorted({n for n, _ in stats})
+    has_score = any("score" in cell for cell in stats.values())
+    lines = [
+        "# Figure 3 (LQR): cosine similarity to the true gradient",
+        "",
+        f"Budget: {budget_text(budget)} (per dimension; runs and interactions from the CSV rows, TD updates per "
+        "iteration and width from the flags, which the CSV does not store).",
+        "",
+        "Each run contributes its mean cosine over its critics and its evaluations after the first (the first "
+        "evaluation is excluded); the table gives the mean over runs and a 95 % percentile bootstrap CI over runs "
+        f"({BOOTSTRAP_RESAMPLES:,} resamples, numpy default_rng(0)). Headline: the pathwise estimator "
+        "E[∇_u Q̂(s, Ks) sᵀ]" + ("; the score-function estimator is secondary." if has_score else "."),
+        "",
+        "| dimension | configuration | runs | evaluations used (interactions) | pathwise cosine: mean [95 % CI] |"
+        + (" score-function cosine (secondary): mean [95 % CI] |" if has_score else ""),
+        "|---|---|---|---|---|" + ("---|" if has_score else ""),
+    ]
+    for (n, config), cell in stats.items():
+        evals = cell["evaluations"]
+        used = f"{len(evals)} ({evals[0]:,} to {evals[-1]:,})" if evals else "none (a single evaluation)"
+        runs = cell.get("pathwise", cell.get("score", dict(runs=0)))["runs"]
+        lines.append(
+            f"| {n}D | {config} | {runs} | {used} | {_ci_text(cell.get('pathwise'))} |"
+            + (f" {_ci_text(cell.get('score'))} |" if has_score else "")
+        )
+    lines += ["", "min-target against off-policy (pathwise):", ""]
+    for n in dims:
+        mt, op = (stats.get((n, c), {}).get("pathwise") for c in ("min-target", "off-policy"))
+        if mt is None or op is None or math.isnan(mt["mean"]) or math.isnan(op["mean"]):
+            lines.append(f"- {n}D: not both configurations have pathwise results; no comparison.")
+            continue
+        below = "yes" if mt["mean"] < op["mean"] else "no"
+        text = f"- {n}D: min-target's mean ({mt['mean']:.3f}) is below off-policy's ({op['mean']:.3f}): {below}. "
+        if math.isnan(mt["low"]) or math.isnan(op["low"]):
+            text += "Their CIs: n/a (fewer than two runs)."
+        else:
+            overlap = "yes" if mt["low"] <= op["high"] and op["low"] <= mt["high"] else "no"
+            text += (
+                f"Their 95 % CIs [{mt['low']:.3f}, {mt['high']:.3f}] and [{op['low']:.3f}, {op['high']:.3f}] "
+                f"overlap: {overlap}."
             )
-            for patch, color in zip(box["boxes"], colors):
-                patch.set(facecolor=color, alpha=0.8 if e == 0 else 0.35, hatch=None if e == 0 else "//")
-        ax.set_xticks(np.arange(len(args.configs)), args.configs, rotation=20)
-        ax.set_title(f"{n}D LQR")
-        lowest = min([r["cosine"] for r in rows if r["dimension"] == n], default=-1.0)
-        ax.set_ylim(max(-1.05, lowest - 0.05), 1.02)
+        lines.append(text)
+    return "\n".join(lines) + "\n"
+
+
+def plot_figure3(rows, budget: dict, path: str, stats: dict | None = None):
+    """Figure 3 style: one panel per dimension, one box per configuration (pathwise estimator filled, score function
+    hatched) of the cosine of each critic at each evaluation after the first, and over it a dot with an error bar:
+    the mean over runs with its 95 % bootstrap CI (summarize). Each panel's y-axis is zoomed to the whiskers and CIs;
+    values beyond it are counted at the axis edge ("▼ 3 below" / "▲ 1 above"). The title carries the budget.
+    Returns the (closed) figure, whose axes, texts and limits can still be read."""
+    dims, configs = dimensions_and_configs(rows)
+    stats = summarize(rows) if stats is None else stats
+    estimators = [e for e in ESTIMATORS if any(r["estimator"] == e for r in rows)]
+    fig, axes = plt.subplots(
+        1, len(dims), figsize=(max(5.5 * len(dims), 7.0), 4.8), squeeze=False, layout="constrained"
+    )
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    width = 0.8 / len(estimators)
+    for ax, n in zip(axes[0], dims):
+        drawn, extent = [], []
+        for e, estimator in enumerate(estimators):
+            for c, config in enumerate(configs):
+                values = [v for vs in cosines_after_first(rows, n, config, estimator).values() for v in vs]
+                if not values:
+                    continue
+                pos = c + (e - (len(estimators) - 1) / 2) * width
+                box = ax.boxplot(
+                    [values],
+                    positions=[pos],
+                    widths=0.9 * width,
+                    patch_artist=True,
+                    manage_ticks=False,
+                    flierprops=dict(marker=".", markersize=4, alpha=0.6),
+                    medianprops=dict(color="black", lw=1),
+                )
+                box["boxes"][0].set(
+                    facecolor=colors[c % len(colors)], alpha=0.8 if e == 0 else 0.35, hatch=None if e == 0 else "//"
+                )
+                extent += [y for line in box["whiskers"] for y in line.get_ydata()]
+                cell = stats.get((n, config), {}).get(estimator)
+                if cell is not None and not math.isnan(cell["mean"]):
+                    mean, low, high = cell["mean"], cell["low"], cell["high"]
+                    has_ci = not math.isnan(low)
+                    ax.errorbar(
+                        [pos],
+                        [mean],
+                        yerr=[[mean - low], [high - mean]] if has_ci else None,
+                        fmt="o",
+                        color="black",
+                        markerfacecolor="black" if e == 0 else "white",
+                        markersize=4.5,
+                        capsize=3,
+                        lw=1.2,
+                        zorder=5,
+                    )
+                    extent += [mean] + ([low, high] if has_ci else [])
+                drawn.append((pos, values))
         ax.axhline(1.0, color="gray", lw=0.5)
+        ax.set_xticks(np.arange(len(configs)), configs, rotation=20)
+        ax.set_xlim(-0.6, len(configs) - 0.4)
+        lo, hi = (min(extent), max(extent)) if extent else (-1.0, 1.0)
+        pad = max(0.08 * (hi - lo), 0.01)
+        ylim = (lo - pad, hi + pad)
+        ax.set_ylim(*ylim)
+        edge = matplotlib.transforms.blended_transform_factory(ax.transData, ax.transAxes)
+        for pos, values in drawn:
+            below, above = sum(v < ylim[0] for v in values), sum(v > ylim[1] for v in values)
+            for count, y, marker, word in ((below, 0.025, "v", "below"), (above, 0.975, "^", "above")):
+                if count:
+                    ax.plot([pos], [y], marker=marker, color="black", ls="none", transform=edge, clip_on=False)
+                    ax.text(pos + 0.07, y, f"{count} {word}", transform=edge, fontsize=7, va="center", ha="left")
+        title = f"{n}D LQR"
+        if len(set(budget["runs"].values())) > 1 or len(set(budget["interactions"].values())) > 1:
+            title += f" ({budget['runs'][n]} runs, {budget['interactions'][n]:,} interactions)"
+        ax.set_title(title)
     axes[0][0].set_ylabel("cosine(estimated, true ∇_K J)")
     fig.suptitle(
-        f"{args.exp_name}: {args.num_runs} runs; filled: pathwise ∇_u Q̂, hatched: score function with baseline"
+        f"Figure 3, LQR: {budget_text(budget)}\n"
+        "box: each critic's cosine at the evaluations after the first; dot and bar: mean over runs, 95 % bootstrap CI"
+        + ("\nfilled: pathwise ∇_u Q̂ (headline), hatched: score function with baseline" if len(estimators) > 1 else ""),
+        fontsize=9,
     )
-    fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+    return fig
+
+
+def write_figure_and_summary(rows, args: Args) -> SimpleNamespace:
+    """The end of every run and all of --plot-csv: Figure 3 (FIGURE_NAME) and the markdown summary (SUMMARY_NAME,
+    also printed) of the rows, into args.results_dir."""
+    os.makedirs(args.results_dir, exist_ok=True)
+    budget, stats = study_budget(rows, args), summarize(rows)
+    summary = summary_markdown(stats, budget)
+    figure_path, summary_path = (os.path.join(args.results_dir, name) for name in (FIGURE_NAME, SUMMARY_NAME))
+    figure = plot_figure3(rows, budget, figure_path, stats)
+    with open(summary_path, "w") as f:
+        f.write(summary)
+    print(summary, flush=True)
+    return SimpleNamespace(figure_path=figure_path, summary_path=summary_path, summary=summary, figure=figure)
+
+
+def plot_from_csv(args: Args, argv) -> SimpleNamespace:
+    """--plot-csv: the figure and summary from existing CSVs, no training. The CSV lacks the width and the TD updates
+    per iteration: the title takes --hidden-size and --td-updates-per-iter, with a note when neither they nor --quick
+    were given (argv: the command line)."""
+    rows = read_csv(args.plot_csv)
+    given = {a.split("=")[0].replace("_", "-") for a in argv}
+    for flag in ("--hidden-size", "--td-updates-per-iter"):
+        if flag not in given and "--quick" not in given:
+            value = getattr(args, flag[2:].replace("-", "_"))
+            print(
+                f"note: the CSV does not store {flag[2:]}; the title uses the default {flag} {value}", file=sys.stderr
+            )
+    out = write_figure_and_summary(rows, args)
+    print(f"wrote {out.figure_path} and {out.summary_path} from {len(rows)} rows of {', '.join(args.plot_csv)}")
+    return SimpleNamespace(args=args, rows=rows, **vars(out))
 
 
 # ---------------------------------------------------------------- the study
@@ -754,6 +1013,8 @@ def benchmark_td_update(args: Args) -> dict:
 def main(argv=None):
     args = parse_args(argv)
     check_args(args)
+    if args.plot_csv:
+        return plot_from_csv(args, sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
@@ -780,11 +1041,12 @@ def main(argv=None):
             }
             print(f"{n:>3}D {config:<13} mean cosine pathwise {mean['pathwise']:+.3f} score {mean['score']:+.3f}")
         print(f"    {n}D done after {time.time() - start:.0f}s", flush=True)
-    csv_path, figure_path = os.path.join(args.results_dir, CSV_NAME), os.path.join(args.results_dir, FIGURE_NAME)
+    csv_path = os.path.join(args.results_dir, CSV_NAME)
     write_csv(rows, csv_path)
-    plot_figure3(rows, args, figure_path)
-    print(f"wrote {csv_path} and {FIGURE_NAME} ({time.time() - start:.0f}s)")
-    return SimpleNamespace(args=args, rows=rows, csv_path=csv_path, figure_path=figure_path)
+    # The figure and summary from the CSV just written, exactly as --plot-csv redraws them later.
+    out = write_figure_and_summary(read_csv([csv_path]), args)
+    print(f"wrote {csv_path}, {FIGURE_NAME} and {SUMMARY_NAME} ({time.time() - start:.0f}s)")
+    return SimpleNamespace(args=args, rows=rows, csv_path=csv_path, **vars(out))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Tests of lqr_gradient_study.py (Revisiting PPO §4.2, Appendix E, Figure 3): exact LQR closed forms
 against Monte Carlo and finite differences, the gradient estimators and evaluate() against an exact critic,
 critics trained at a small scale against the true gradient, what each configuration flag and --quick change,
-check_args, and the CLI's outputs. Seeded; well under two minutes on 2 cores."""
+check_args, the CLI's outputs, and the figure and summary (bootstrap CIs, zoomed axes, --plot-csv). Seeded; well under
+two minutes on 2 cores."""
 
 import csv
 import dataclasses
@@ -10,6 +11,7 @@ import re
 import subprocess
 import sys
 
+import matplotlib.cbook
 import numpy as np
 import pytest
 import torch
@@ -216,8 +218,14 @@ def run_cli(tmp_path, name, *flags):
     return proc, out
 
 
-def test_cli_writes_csv_and_figure_deterministically(tmp_path):
-    proc, out = run_cli(tmp_path, "a")
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """One tiny CLI run (2-D and 3-D, 2 runs, 2 evaluations), shared by the tests that read its outputs."""
+    return run_cli(tmp_path_factory.mktemp("tiny"), "a")
+
+
+def test_cli_writes_csv_and_figure_deterministically(tmp_path, tiny_run):
+    proc, out = tiny_run
     assert proc.returncode == 0, proc.stderr
     with open(out / lqr.CSV_NAME) as f:
         rows = list(csv.DictReader(f))
@@ -231,6 +239,7 @@ def test_cli_writes_csv_and_figure_deterministically(tmp_path):
     assert all(-1.0 <= float(r["cosine"]) <= 1.0 and float(r["relative_error"]) >= 0.0 for r in rows)
     with open(out / lqr.FIGURE_NAME, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(out / lqr.FIGURE_NAME) > 10000
+    assert (out / lqr.SUMMARY_NAME).read_text() in proc.stdout  # the summary is printed and written
     same, out_same = run_cli(tmp_path, "b")
     assert same.returncode == 0
     assert (out_same / lqr.CSV_NAME).read_bytes() == (out / lqr.CSV_NAME).read_bytes()
@@ -299,7 +308,7 @@ def test_quick_runs_the_documented_scale_and_explicit_flags_win(tmp_path, monkey
     assert quick == (2, 40000, 500, 64)
     assert (parsed.interactions_per_iter, parsed.eval_every, parsed.batch_size) == (5000, 20000, 250)  # defaults
     log = record_study(monkeypatch)
-    monkeypatch.setattr(lqr, "plot_figure3", lambda rows, args, path: None)
+    monkeypatch.setattr(lqr, "plot_figure3", lambda *args, **kwargs: None)
     explicit = ["--num-runs", "1", "--interactions-per-iter", "20000", "--batch-size", "32", "--configs", "off-policy"]
     out = lqr.main(["--quick", *explicit, "--dims", "2", "--threads", "1", "--results-dir", str(tmp_path)])
     assert (out.args.num_runs, out.args.interactions_per_iter, out.args.batch_size) == (1, 20000, 32)
@@ -425,3 +434,181 @@ def test_fast_td_update_equals_the_autograd_reference():
     plain = ~critic.layernorm
     assert (critic.ln_gain.grad[:, plain] == 0).all() and (critic.ln_gain[:, plain] == 1).all()
     assert (critic.ln_bias.grad[:, plain] == 0).all() and (critic.ln_bias[:, plain] == 0).all()
+
+
+# ---------------------------------------------------------------- the figure and the summary
+def test_bootstrap_ci_of_known_samples():
+    """A constant sample: a zero-width CI at its value. Normal samples (standardised to mean 0.5, std 0.1): the CI
+    covers the mean, is about ±1.96 standard errors wide and narrows as 1/√runs; the same call gives the same CI."""
+    assert lqr.bootstrap_ci([0.7] * 8) == pytest.approx((0.7, 0.7, 0.7), abs=1e-12)
+    rng, widths = np.random.default_rng(3), {}
+    for runs in (10, 40, 160):
+        z = rng.standard_normal(runs)
+        sample = 0.5 + 0.1 * (z - z.mean()) / z.std(ddof=1)
+        mean, low, high = lqr.bootstrap_ci(sample)
+        assert mean == pytest.approx(sample.mean(), abs=1e-12)
+        assert low < sample.mean() < high and low < 0.5 < high
+        standard_error = sample.std(ddof=1) / np.sqrt(runs)
+        assert 0.8 * 2 * 1.96 * standard_error < high - low < 1.1 * 2 * 1.96 * standard_error, (runs, low, high)
+        widths[runs] = high - low
+        assert lqr.bootstrap_ci(sample) == (mean, low, high)
+    assert 1.7 < widths[10] / widths[40] < 2.3 and 1.7 < widths[40] / widths[160] < 2.3
+    one = lqr.bootstrap_ci([0.3])  # one run: a mean, no interval
+    assert one[0] == 0.3 and np.isnan(one[1]) and np.isnan(one[2])
+
+
+def cosine_row(n, config, run, interactions, critic, cosine, estimator="pathwise"):
+    return dict(
+        dimension=n,
+        configuration=config,
+        run=run,
+        interactions=interactions,
+        critic=critic,
+        estimator=estimator,
+        cosine=cosine,
+        relative_error=0.5,
+    )
+
+
+def test_each_run_contributes_its_mean_over_the_evaluations_after_the_first():
+    """Hand-built rows, shuffled: the first evaluation (1,000 interactions) is left out, critics and later evaluations
+    averaged per run; other configurations, dimensions and the other estimator do not mix in."""
+    cosines = {  # run: {interactions: (critic 0, critic 1)}
+        0: {1000: (-1.0, -1.0), 2000: (0.2, 0.4), 3000: (0.6, 0.8)},  # mean after the first: 0.5
+        1: {1000: (1.0, 1.0), 2000: (0.1, 0.3), 3000: (0.5, 0.3)},  # 0.3
+    }
+    rows = [
+        cosine_row(4, "off-policy", run, i, critic, c)
+        for run, evals in cosines.items()
+        for i, pair in evals.items()
+        for critic, c in enumerate(pair)
+    ]
+    rows += [cosine_row(4, "min-target", 0, i, 0, 0.9) for i in (1000, 2000)]
+    rows += [cosine_row(5, "off-policy", 0, i, 0, -0.9) for i in (1000, 2000)]
+    rows += [cosine_row(4, "off-policy", run, i, 0, 0.05 * run, "score") for run in (0, 1) for i in (1000, 3000)]
+    rows = [rows[i] for i in np.random.default_rng(0).permutation(len(rows))]
+    np.testing.assert_allclose(lqr.run_means(rows, 4, "off-policy"), [0.5, 0.3], atol=1e-12)
+    np.testing.assert_allclose(lqr.run_means(rows, 4, "off-policy", "score"), [0.0, 0.05], atol=1e-12)
+    np.testing.assert_allclose(lqr.run_means(rows, 4, "min-target"), [0.9], atol=1e-12)
+    stats = lqr.summarize(rows)
+    assert stats[(4, "off-policy")]["evaluations"] == [2000, 3000]
+    assert stats[(4, "off-policy")]["pathwise"]["runs"] == 2
+    assert stats[(4, "off-policy")]["pathwise"]["mean"] == pytest.approx(0.4, abs=1e-12)
+    assert stats[(5, "off-policy")]["pathwise"]["mean"] == pytest.approx(-0.9)
+
+
+def test_summary_compares_min_target_with_off_policy_plainly():
+    """Per dimension: whether min-target's mean is below off-policy's and whether their 95 % CIs overlap; pathwise is
+    the headline column, the score-function one is labelled secondary."""
+    ci = lambda mean, low, high: dict(mean=mean, low=low, high=high, runs=10)  # noqa: E731
+    stats = {
+        (8, "off-policy"): dict(evaluations=[40000], pathwise=ci(0.80, 0.75, 0.85), score=ci(0.1, 0.0, 0.2)),
+        (8, "min-target"): dict(evaluations=[40000], pathwise=ci(0.78, 0.70, 0.84), score=ci(0.1, 0.0, 0.2)),
+        (16, "off-policy"): dict(evaluations=[40000], pathwise=ci(0.60, 0.55, 0.65), score=ci(0.1, 0.0, 0.2)),
+        (16, "min-target"): dict(evaluations=[40000], pathwise=ci(0.75, 0.70, 0.80), score=ci(0.1, 0.0, 0.2)),
+    }
+    budget = dict(td_updates_per_iter=5000, hidden_size=64, runs={8: 10, 16: 10}, interactions={8: 40000, 16: 40000})
+    text = lqr.summary_markdown(stats, budget)
+    assert "- 8D: min-target's mean (0.780) is below off-policy's (0.800): yes." in text
+    assert "[0.700, 0.840] and [0.750, 0.850] overlap: yes." in text
+    assert "- 16D: min-target's mean (0.750) is below off-policy's (0.600): no." in text
+    assert "[0.700, 0.800] and [0.550, 0.650] overlap: no." in text
+    assert "| pathwise cosine: mean [95 % CI] | score-function cosine (secondary): mean [95 % CI] |" in text
+    assert "| 8D | min-target | 10 | 1 (40,000 to 40,000) | 0.780 [0.700, 0.840] | 0.100 [0.000, 0.200] |" in text
+
+
+def synthetic_rows(runs_per_dim, outlier=True):
+    """Cosines near 0.9 for every configuration and estimator, 3 evaluations of 2 critics per run; with outlier, one
+    pathwise cosine of -1 (min-target, 8-D, run 2, a later evaluation)."""
+    rng, rows = np.random.default_rng(11), []
+    for n, runs in runs_per_dim.items():
+        for config in lqr.CONFIGS:
+            for run in range(runs):
+                for i in (2000, 4000, 6000):
+                    for critic in (0, 1):
+                        for estimator in lqr.ESTIMATORS:
+                            c = float(0.9 + 0.02 * rng.standard_normal())
+                            rows.append(cosine_row(n, config, run, i, critic, c, estimator))
+    if outlier:
+        (far,) = [
+            r
+            for r in rows
+            if (r["dimension"], r["configuration"], r["run"], r["interactions"], r["critic"])
+            == (8, "min-target", 2, 4000, 1)
+            and r["estimator"] == "pathwise"
+        ]
+        far["cosine"] = -1.0
+    return rows
+
+
+def test_figure_zooms_past_a_far_outlier_and_counts_it_at_the_edge(tmp_path):
+    """One cosine of -1 among values near 0.9 (written to a CSV and read back): the panel's y-axis holds every whisker
+    and every CI but not the outlier, and the one edge annotation, at min-target's pathwise box, reports 1."""
+    path = tmp_path / "far.csv"
+    lqr.write_csv(synthetic_rows({8: 6}), str(path))
+    rows = lqr.read_csv([str(path)])
+    stats = lqr.summarize(rows)
+    fig = lqr.plot_figure3(rows, lqr.study_budget(rows, lqr.Args()), str(tmp_path / "far.png"), stats)
+    (ax,) = fig.axes
+    low, high = ax.get_ylim()
+    assert -1.0 < 0.5 < low and high < 1.05
+    whiskers = [
+        stat[end]
+        for n, config in stats
+        for e in lqr.ESTIMATORS
+        for stat in matplotlib.cbook.boxplot_stats(sum(lqr.cosines_after_first(rows, n, config, e).values(), []))
+        for end in ("whislo", "whishi")
+    ]
+    cis = [v for cell in stats.values() for e in lqr.ESTIMATORS for v in (cell[e]["low"], cell[e]["high"])]
+    assert low <= min(whiskers + cis) and max(whiskers + cis) <= high
+    assert min(cis) < 0.88  # the outlier's run pulls min-target's CI down: the zoom is not to the boxes alone
+    (note,) = ax.texts
+    assert note.get_text() == "1 below"
+    assert 1.5 < note.get_position()[0] < 2.0  # beside min-target's (third) pathwise (left) box
+    clean = synthetic_rows({8: 6}, outlier=False)
+    fig = lqr.plot_figure3(clean, lqr.study_budget(clean, lqr.Args()), str(tmp_path / "clean.png"))
+    assert not fig.axes[0].texts  # nothing beyond the axis, nothing counted
+
+
+def test_title_carries_the_budget(tmp_path):
+    """TD updates per iteration and width from the args, runs and interactions from the rows (per dimension when they
+    differ), in the title and in the summary."""
+    rows = synthetic_rows({8: 6, 16: 3}, outlier=False)
+    args = dataclasses.replace(lqr.Args(), td_updates_per_iter=1234, hidden_size=48, num_runs=99)
+    budget = lqr.study_budget(rows, args)
+    fig = lqr.plot_figure3(rows, budget, str(tmp_path / "title.png"))
+    title = fig._suptitle.get_text()
+    assert "1,234 TD updates per iteration, width 48, 6 (8D) / 3 (16D) runs, 6,000 interactions" in title
+    assert [ax.get_title() for ax in fig.axes] == [
+        "8D LQR (6 runs, 6,000 interactions)",
+        "16D LQR (3 runs, 6,000 interactions)",
+    ]
+    same = [r for r in rows if r["dimension"] == 8]
+    fig = lqr.plot_figure3(same, lqr.study_budget(same, args), str(tmp_path / "title8.png"))
+    assert "1,234 TD updates per iteration, width 48, 6 runs, 6,000 interactions" in fig._suptitle.get_text()
+    assert "Budget: 1,234 TD updates per iteration, width 48, 6 runs" in lqr.summary_markdown(
+        lqr.summarize(same), lqr.study_budget(same, args)
+    )
+
+
+def test_plot_csv_redraws_the_figure_and_summary_of_a_run(tiny_run, tmp_path):
+    """--plot-csv on the tiny run's CSV split into one file per dimension (so rows of two CSVs are concatenated), with
+    the run's width and TD updates: the same summary and the same PNG, byte for byte, without training. A CSV given
+    twice is refused."""
+    proc, out = tiny_run
+    assert proc.returncode == 0, proc.stderr
+    lines = (out / lqr.CSV_NAME).read_text().splitlines(keepends=True)
+    parts = []
+    for n in ("2", "3"):
+        parts.append(tmp_path / f"d{n}.csv")
+        parts[-1].write_text(lines[0] + "".join(line for line in lines[1:] if line.split(",")[0] == n))
+    flags = ["--hidden-size", "16", "--td-updates-per-iter", "20", "--results-dir", str(tmp_path / "redrawn")]
+    result = lqr.main(["--plot-csv", *map(str, parts), *flags])
+    summary = (tmp_path / "redrawn" / lqr.SUMMARY_NAME).read_text()
+    assert summary == (out / lqr.SUMMARY_NAME).read_text() == result.summary
+    assert "Budget: 20 TD updates per iteration, width 16, 2 runs, 2,000 interactions" in summary
+    assert all(f"| {n}D | {c} | 2 | 1 (2,000 to 2,000) |" in summary for n in (2, 3) for c in lqr.CONFIGS)
+    assert (tmp_path / "redrawn" / lqr.FIGURE_NAME).read_bytes() == (out / lqr.FIGURE_NAME).read_bytes()
+    assert [ax.get_title() for ax in result.figure.axes] == ["2D LQR", "3D LQR"]
+    with pytest.raises(SystemExit, match="repeats a row"):
+        lqr.main(["--plot-csv", str(parts[0]), str(parts[0]), *flags])
