@@ -51,8 +51,9 @@ local run, so `plot_results.py <out>` reads a cluster's sweep as it reads a loca
 command submits only the runs that are missing. A run still queued in an array of <out> is not started again.
 
 presets (config: flags)                                              envs                 seeds
-  mujoco           Fig. 4: ppo_plus, ppo, trpo, sac: their defaults       5 MuJoCo-v5 tasks    1-10
-  dog              Fig. 5: ppo_plus, ppo, trpo, sac                       4 Dog tasks          1-10
+  mujoco           Fig. 4: ppo_plus, ppo (CleanRL's), ppo-ours (--config ours),
+                   trpo (--config paper), sac                             5 MuJoCo-v5 tasks    1-10
+  dog              Fig. 5: the same five                                  4 Dog tasks          1-10
   ablations        Fig. 6-7: ppo_plus and ppo_plus-{on-policy-critic, unbounded-actions,
                    no-entropy, no-layernorm, single-critic, no-gae, min-target}  MuJoCo  1-5
   lambda           Fig. 9: ppo_plus-lambdaL and ppo-lambdaL, L in 0.0 0.5 0.7 0.95       MuJoCo  1-5
@@ -65,7 +66,7 @@ examples
   ./benchmark.sh --algos "ppo_plus ppo sac trpo" --envs "Hopper-v5 Walker2d-v5" --seeds 1-5 --workers 2
   ./benchmark.sh --preset ablations --envs Hopper-v5 --seeds 1-3 --total-timesteps 200000
   ./benchmark.sh --preset lambda --dry-run
-  ./benchmark.sh --algos ppo --envs Ant-v5 --out results/benchmark/ppo-ours -- --config ours
+  ./benchmark.sh --preset mujoco --algos "ppo_plus ppo trpo" --envs "Ant-v5 Hopper-v5" --seeds 1-3 --workers 2
   ./benchmark.sh --preset mujoco --slurm --partition cpu --time 2-00:00:00 --mem 4G
 The python that runs the scripts is $PYTHON if set, else the `python` on PATH.
 EOF
@@ -75,7 +76,6 @@ die() { echo "error: $*" >&2; exit 2; }
 
 declare -A SCRIPT=([ppo_plus]=ppo_plus_continuous.py [ppo]=ppo_continuous.py [trpo]=trpo_continuous.py
                    [sac]=sac_continuous.py)
-ALGOS_ALL="ppo_plus ppo trpo sac"
 MUJOCO_ENVS="Hopper-v5 Walker2d-v5 HalfCheetah-v5 Ant-v5 Humanoid-v5"
 DOG_ENVS="dm_control/dog-stand-v0 dm_control/dog-walk-v0 dm_control/dog-trot-v0 dm_control/dog-run-v0"
 
@@ -91,7 +91,9 @@ default_budget() {
 preset_configs() {
   local a l b
   case "$1" in
-    mujoco | dog) for a in $ALGOS_ALL; do echo "$a|$a|"; done ;;
+    # Fig. 4-5's lines (4.4, Table 2): PPO+, CleanRL's PPO, the paper's "PPO (ours)", the paper's TRPO (CleanRL PR 435), SAC
+    mujoco | dog) printf '%s\n' "ppo_plus|ppo_plus|" "ppo|ppo|" "ppo-ours|ppo|--config ours" "trpo|trpo|--config paper" \
+      "sac|sac|" ;;
     ablations)
       printf '%s\n' "ppo_plus|ppo_plus|" \
         "ppo_plus-on-policy-critic|ppo_plus|--no-off-policy-critic" \

@@ -10,6 +10,9 @@ import numpy as np
 import pytest
 from conftest import BENCH, PY, ROOT, bench, commands, fake_env, read_records, read_scalars
 
+import ppo_continuous
+import trpo_continuous
+
 TINY = ["--algos", "ppo trpo", *"--envs InvertedPendulum-v5 --seeds 1-2 --workers 2 --total-timesteps 256".split()]
 TINY_FLAGS = ["--num-steps", "128", "--eval-every", "128", "--eval-episodes", "1"]  # passed to every run, after --
 
@@ -41,15 +44,15 @@ MUJOCO = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5", "Humanoid-v5"]
     [
         (
             "mujoco",
-            4 * 5 * 10,
-            {"ppo_plus", "ppo", "trpo", "sac"},
+            5 * 5 * 10,
+            {"ppo_plus", "ppo", "ppo-ours", "trpo", "sac"},
             line("sac_continuous.py", "sac", "Humanoid-v5", 10, 5000000),
         ),
         (
             "dog",
-            4 * 4 * 10,
-            {"ppo_plus", "ppo", "trpo", "sac"},
-            line("trpo_continuous.py", "trpo", "dm_control/dog-run-v0", 3, 5000000),
+            5 * 4 * 10,
+            {"ppo_plus", "ppo", "ppo-ours", "trpo", "sac"},
+            line("trpo_continuous.py", "trpo", "dm_control/dog-run-v0", 3, 5000000, "--config", "paper"),
         ),
         (
             "ablations",
@@ -114,7 +117,8 @@ PRESET_EFFECTS = {
     "ppo-no-obs-norm": {"norm_obs": False},
     "ppo_plus": {},
     "ppo": {},
-    "trpo": {},
+    "ppo-ours": {"config": "ours", **ppo_continuous.CONFIGS["ours"], "num_minibatches": 5000 // 250},
+    "trpo": {"config": "paper", **trpo_continuous.CONFIGS["paper"]},
     "sac": {},
 }
 
@@ -142,7 +146,7 @@ def test_each_preset_configuration_changes_only_what_it_names(tmp_path, preset):
         assert changed == PRESET_EFFECTS[exp], exp
         assert (args["exp_name"], args["env_id"], args["seed"], args["progress_bar"]) == (exp, "Hopper-v5", 3, False)
         seen[exp] = True
-    assert len(seen) == {"mujoco": 4, "ablations": 8, "lambda": 8, "buffer": 5, "ppo-sensitivity": 5}[preset]
+    assert len(seen) == {"mujoco": 5, "ablations": 8, "lambda": 8, "buffer": 5, "ppo-sensitivity": 5}[preset]
 
 
 def test_dry_run_applies_the_overrides_in_order(tmp_path):
