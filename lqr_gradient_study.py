@@ -9,6 +9,11 @@ import time
 from dataclasses import dataclass, replace
 from types import SimpleNamespace
 
+# MKL reads MKL_CBWR once, as torch loads it. AUTO fixes its code path, so that a matmul's roundings no longer depend
+# on where its operands sit in memory: a same-seed run, a resumed run and a reloaded model then compute bitwise alike
+# on any x86 CPU (without it, on an AMD EPYC, they did not; docs/checkpoints.md). Set MKL_CBWR yourself to override.
+os.environ.setdefault("MKL_CBWR", "AUTO")
+
 import matplotlib
 
 matplotlib.use("Agg")

@@ -17,6 +17,10 @@ from types import SimpleNamespace
 from typing import Callable, Literal, Optional
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for --capture-video
+# MKL reads MKL_CBWR once, as torch loads it. AUTO fixes its code path, so that a matmul's roundings no longer depend
+# on where its operands sit in memory: a same-seed run, a resumed run and a reloaded model then compute bitwise alike
+# on any x86 CPU (without it, on an AMD EPYC, they did not; docs/checkpoints.md). Set MKL_CBWR yourself to override.
+os.environ.setdefault("MKL_CBWR", "AUTO")
 
 import gymnasium as gym
 import numpy as np

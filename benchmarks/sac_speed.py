@@ -12,6 +12,7 @@ process; each timed run starts from the same initial weights after its own --war
     OMP_NUM_THREADS=2 python benchmarks/sac_speed.py --steps 1000 --threads 2 --repeats 3
 """
 
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -19,7 +20,9 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
-import torch
+
+os.environ.setdefault("MKL_CBWR", "AUTO")  # as sac_continuous.py sets it, before torch loads MKL
+import torch  # noqa: E402
 import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim

@@ -18,6 +18,7 @@ os.environ["WANDB_MODE"] = "offline"
 # one thread per test process: the runs here are tiny, and two OpenMP threads on a busy 2-core machine
 # spin against each other (measured here: a 250x300x256 matmul went from 0.5 ms to 15 ms)
 os.environ["OMP_NUM_THREADS"] = "1"
+os.environ.setdefault("MKL_CBWR", "AUTO")  # as every script sets it, before torch loads MKL (the scripts say why)
 
 import torch  # noqa: E402
 

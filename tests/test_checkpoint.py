@@ -370,3 +370,31 @@ def test_a_dm_control_env_is_reset_on_resume(capsys):
     assert "episodes in progress are dropped" in capsys.readouterr().out
     assert restart.shape == obs.shape and not np.array_equal(restart, obs)
     assert fresh.envs[0].episode_lengths == 0  # the dropped episode's steps are not counted
+
+
+MKL_PROBE = """
+import builtins, os, sys
+seen = []
+real_import = builtins.__import__
+def probe(name, *args, **kwargs):
+    if name.split(".")[0] == "torch" and "torch" not in sys.modules and not seen:
+        seen.append(os.environ.get("MKL_CBWR"))
+    return real_import(name, *args, **kwargs)
+builtins.__import__ = probe
+sys.path.insert(0, sys.argv[1])
+__import__(sys.argv[2])
+print(seen[0], os.environ["MKL_CBWR"])
+"""
+
+
+@pytest.mark.parametrize("name", [*SCRIPTS, "lqr_gradient_study"])
+def test_each_script_sets_mkl_cbwr_before_torch_loads_mkl_and_a_users_setting_wins(name):
+    """MKL reads MKL_CBWR once, as torch loads it: the scripts' exact resume and same-seed runs rest on AUTO being in
+    effect then (without it, on an AMD EPYC, a resumed TRPO run logged another KL in the 8th digit)."""
+    env = {k: v for k, v in ENV.items() if k != "MKL_CBWR"}
+    out = subprocess.run([PY, "-c", MKL_PROBE, str(ROOT), name], env=env, capture_output=True, text=True, timeout=120)
+    assert out.stdout.split() == ["AUTO", "AUTO"], out.stderr
+    out = subprocess.run(
+        [PY, "-c", MKL_PROBE, str(ROOT), name], env=dict(env, MKL_CBWR="COMPATIBLE"), capture_output=True, text=True
+    )
+    assert out.stdout.split() == ["COMPATIBLE", "COMPATIBLE"], out.stderr
