@@ -59,6 +59,7 @@ presets (config: flags)                                              envs       
   lambda           Fig. 9: ppo_plus-lambdaL and ppo-lambdaL, L in 0.0 0.5 0.7 0.95       MuJoCo  1-5
   buffer           Fig. 8: ppo_plus-bufferB, B in 5000 10000 50000 100000 200000         MuJoCo  1-5
   ppo-sensitivity  Fig. 1: ppo, ppo-no-reward-norm, ppo-no-obs-norm, ppo-lambda0.0, ppo-lambda0.7  MuJoCo  1-5
+  bounds           Fig. 2b: ppo, its out-of-bound actions (action_bounds_study.py --runs OUT)  MuJoCo  1-5
 MuJoCo = Hopper-v5 Walker2d-v5 HalfCheetah-v5 Ant-v5 Humanoid-v5;
 Dog = dm_control/dog-stand-v0 dm_control/dog-walk-v0 dm_control/dog-trot-v0 dm_control/dog-run-v0.
 
@@ -105,10 +106,11 @@ preset_configs() {
         "ppo_plus-min-target|ppo_plus|--min-target" ;;
     lambda) for a in ppo_plus ppo; do for l in 0.0 0.5 0.7 0.95; do echo "$a-lambda$l|$a|--gae-lambda $l"; done; done ;;
     buffer) for b in 5000 10000 50000 100000 200000; do echo "ppo_plus-buffer$b|ppo_plus|--buffer-size $b"; done ;;
+    bounds) echo "ppo|ppo|" ;;  # Fig. 2b: how often CleanRL's PPO acts out of the Box (charts/out_of_bounds_*)
     ppo-sensitivity)
       printf '%s\n' "ppo|ppo|" "ppo-no-reward-norm|ppo|--no-norm-reward" "ppo-no-obs-norm|ppo|--no-norm-obs" \
         "ppo-lambda0.0|ppo|--gae-lambda 0.0" "ppo-lambda0.7|ppo|--gae-lambda 0.7" ;;
-    *) die "unknown --preset '$1' (mujoco, dog, ablations, lambda, buffer, ppo-sensitivity)" ;;
+    *) die "unknown --preset '$1' (mujoco, dog, ablations, lambda, buffer, ppo-sensitivity, bounds)" ;;
   esac
 }
 

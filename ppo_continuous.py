@@ -54,7 +54,7 @@ class Args:
     progress_bar: bool = True
     """whether to show a progress bar with step, SPS and the last return; without it, one line per evaluation"""
     checkpoint_every: int = 100000
-    """write `runs/{run_name}/checkpoint.pt` every this many env steps, at an update boundary (0: only when stopped)"""
+    """write `runs/{run_name}/checkpoint.pt` every this many env steps, after an iteration (0: only when stopped)"""
     resume: Optional[str] = None
     """a checkpoint, or a run folder holding one: go on with that run where it stopped, with its own flags"""
 
@@ -272,8 +272,8 @@ class Normalizer:
         } | {"returns": torch.tensor(np.asarray(self.returns, np.float64))}
 
     def load_state_dict(self, state: dict) -> None:
-        def array(value) -> np.ndarray:  # a tensor (on any device, as map_location put it) or array-like
-            return (value.detach().cpu().numpy() if torch.is_tensor(value) else np.asarray(value)).astype(np.float64)
+        def array(value: torch.Tensor) -> np.ndarray:  # on any device, as map_location put it
+            return value.detach().cpu().numpy().astype(np.float64)
 
         for key, value in state.items():
             if key == "returns":
@@ -317,8 +317,14 @@ class Actor(nn.Module):
         mean = self.mean(obs)
         return mean, self.log_std.expand_as(mean)
 
-    def env_action(self, action: np.ndarray) -> np.ndarray:
-        return np.clip(action, self.action_low, self.action_high)
+    def env_action(self, x: np.ndarray) -> np.ndarray:
+        """The policy's action (the unbounded sample, NumPy: PPO acts with numpy_forward) -> clipped into the Box."""
+        return np.clip(x, self.action_low, self.action_high)
+
+    def box_units(self, x: torch.Tensor) -> torch.Tensor:
+        """The policy's action in the Box's normalised units, where the Box is [-1, 1] (Fig. 2b's unit)."""
+        low, high = (torch.as_tensor(b, device=x.device) for b in (self.action_low, self.action_high))
+        return (2.0 * x - (high + low)) / (high - low)
 
 
 def numpy_forward(net: nn.Sequential):
@@ -359,9 +365,9 @@ class Critic(nn.Module):
 
 
 # ---------------------------------------------------------------- the math of PPO
-def gaussian_log_prob(mean, log_std, action) -> torch.Tensor:
-    """log N(action; mean, exp(log_std)) summed over action dims (no tanh: the policy is unbounded)."""
-    z = (action - mean) * torch.exp(-log_std)
+def policy_log_prob(mean, log_std, u) -> torch.Tensor:
+    """log pi(u|s) = log N(u; mean, exp(log_std)) summed over action dims (no tanh: the policy is unbounded)."""
+    z = (u - mean) * torch.exp(-log_std)
     return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
@@ -426,13 +432,25 @@ def value_loss(newvalues, oldvalues, returns, clip_coef: float, clip_vloss: bool
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
-    var_y = target.var(unbiased=False).item()
-    return float("nan") if var_y == 0 else 1.0 - (target - predicted).var(unbiased=False).item() / var_y
+    """1 - Var(target - predicted) / Var(target) over the batch, as CleanRL logs it; nan where the target is constant.
+    Var is the population variance, in float64: the ratio is the same for the unbiased one, and float64 keeps the
+    float32 roundings of a large sum out of it."""
+    predicted, target = predicted.double(), target.double()
+    var = target.var(correction=0)
+    return float("nan") if var == 0 else (1.0 - (target - predicted).var(correction=0) / var).item()
+
+
+def out_of_bounds(x: torch.Tensor) -> tuple:
+    """Fig. 2b: of the policy's actions x, in the Box's normalised units where the Box is [-1, 1], the share of
+    components outside it and the mean distance |x - clip(x, -1, 1)| over all components (those inside count 0, so
+    it is E|x - clip(x)|, what clipping moves a component by on average). Bounded (tanh) actions give 0 and 0."""
+    excess = (x.abs() - 1.0).clamp_min(0.0)
+    return (excess > 0).float().mean().item(), excess.mean().item()
 
 
 # ---------------------------------------------------------------- acting, collecting, evaluating
 def collect_rollout(envs, actor, normalizer: Normalizer, next_obs: np.ndarray, steps_per_env: int, device):
-    """One rollout of [T, N, ...] tensors: obs (normalised), actions (the unclipped Gaussian samples), rewards
+    """One rollout of [T, N, ...] tensors: obs (normalised), u (the unclipped Gaussian samples), rewards
     (normalised), next_obs (the normalised s'_t: the true final observation where an episode ended, normalised
     with the statistics of the observation it replaces), terminations, dones. next_obs comes in and goes out
     normalised. Also returns (return, length, env steps into the rollout) of every episode that ended, in raw
@@ -443,7 +461,7 @@ def collect_rollout(envs, actor, normalizer: Normalizer, next_obs: np.ndarray, s
     obs_dim, act_dim = next_obs.shape[1], envs.single_action_space.shape[0]
     D = {
         "obs": np.zeros((steps_per_env, n, obs_dim), np.float32),
-        "actions": np.zeros((steps_per_env, n, act_dim), np.float32),
+        "u": np.zeros((steps_per_env, n, act_dim), np.float32),
         "rewards": np.zeros((steps_per_env, n), np.float32),
         "next_obs": np.zeros((steps_per_env, n, obs_dim), np.float32),
         "terminations": np.zeros((steps_per_env, n), np.float32),
@@ -455,8 +473,8 @@ def collect_rollout(envs, actor, normalizer: Normalizer, next_obs: np.ndarray, s
     episodes = []
     for t in range(steps_per_env):
         D["obs"][t] = next_obs
-        D["actions"][t] = action = policy_mean(next_obs) + noise[t]
-        raw_obs, reward, terminated, truncated, infos = envs.step(actor.env_action(action))
+        D["u"][t] = u = policy_mean(next_obs) + noise[t]
+        raw_obs, reward, terminated, truncated, infos = envs.step(actor.env_action(u))
         done = terminated | truncated
         D["rewards"][t] = normalizer.reward(reward, done)
         D["terminations"][t], D["dones"][t] = terminated, done
@@ -523,29 +541,313 @@ def load_checkpoint(path: str, device):
     agent.actor.load_state_dict(ckpt["actor"])
     agent.critic.load_state_dict(ckpt["critic"])
     agent.normalizer.load_state_dict(ckpt["normalizer"])
-    return agent, saved, ckpt
+    return agent, saved
 
 
-# ---------------------------------------------------------------- checkpoints: a stopped run goes on exactly
+# ---------------------------------------------------------------- training
+def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
+    """CleanRL's PPO for --total-timesteps env steps, from scratch or from resume = (checkpoint, its path) on; a
+    signal in stop (stop_signals()) ends the run after its current update, with a checkpoint."""
+    run = Run(args, resume, stop)  # the run's name and folder, its counters, writer and checkpoints; seeds every RNG
+    envs, eval_env = make_vector_env(args.env_id, args.num_envs), make_eval_env(args, run.name)
+    agent = build(args, envs.single_observation_space.shape[0], envs.single_action_space, device)
+    actor, critic, optimizer, normalizer = agent.actor, agent.critic, agent.optimizer, agent.normalizer
+    next_obs, _ = envs.reset(seed=args.seed)
+    next_obs = normalizer.observation(next_obs, update=True)
+    # on resume all restored: the networks, Adam, the normaliser's statistics and returns, the normalised next_obs
+    next_obs = run.start(envs, eval_env, next_obs, {"agent": agent})
+    if not run.envs_restored:  # reset instead: a raw observation, no discounted return so far
+        next_obs = normalizer.observation(next_obs, update=True)
+        normalizer.returns[:] = 0.0
+    steps_per_env, num_iterations = args.num_steps // args.num_envs, args.total_timesteps // args.num_steps
+
+    for iteration in run.iterations(num_iterations, args.num_steps):
+        # the learning rate is annealed by iteration: a resumed run's first iteration sets the one it would have had
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = (1.0 - iteration / num_iterations) * args.learning_rate
+
+        # ---- rollout with the current policy
+        with run.timed("rollout"):
+            D, next_obs, episodes = collect_rollout(envs, actor, normalizer, next_obs, steps_per_env, device)
+        run.count(args.num_steps, episodes)
+
+        # ---- old log-probs, values and GAE of the batch, in one pass each
+        with run.timed("advantage"), torch.no_grad():
+            D["logp"] = policy_log_prob(*actor(D["obs"]), D["u"])
+            D["values"], next_values = bootstrap_values(critic, D["obs"], D["next_obs"], D["terminations"], D["dones"])
+            D["advantages"], D["returns"] = gae(
+                D["rewards"], D["values"], next_values, D["terminations"], D["dones"], args.gamma, args.gae_lambda
+            )
+            flat = {k: v.reshape(args.num_steps, *v.shape[2:]) for k, v in D.items()}
+
+        # ---- K epochs of minibatch updates of the joint loss (CleanRL)
+        with run.timed("update"):
+            clipfracs = []
+            for epoch in range(args.update_epochs):
+                perm = torch.randperm(args.num_steps, device=device)
+                for start in range(0, args.num_steps, args.minibatch_size):
+                    idx = perm[start : start + args.minibatch_size]
+                    mb = {k: flat[k][idx] for k in ("obs", "u", "logp", "values", "advantages", "returns")}
+                    mean, log_std = actor(mb["obs"])
+                    newlogp = policy_log_prob(mean, log_std, mb["u"])
+                    pg_loss, old_approx_kl, approx_kl, clipfrac = ppo_policy_loss(
+                        newlogp, mb["logp"], mb["advantages"], args.clip_coef, args.norm_adv
+                    )
+                    newvalues = critic(mb["obs"])
+                    v_loss = value_loss(newvalues, mb["values"], mb["returns"], args.clip_coef, args.clip_vloss)
+                    entropy = gaussian_entropy(log_std).mean()
+                    loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.params, args.max_grad_norm)
+                    optimizer.step()
+                    clipfracs.append(clipfrac)
+                if args.target_kl is not None and approx_kl.item() > args.target_kl:
+                    break
+
+        # ---- log (CleanRL's keys, once per update: the hot loops never call .item()), evaluate, checkpoint
+        out_of_bounds_fraction, out_of_bounds_error = out_of_bounds(actor.box_units(flat["u"]))  # Fig. 2b
+        run.log(
+            {
+                "charts/out_of_bounds_fraction": out_of_bounds_fraction,
+                "charts/out_of_bounds_error": out_of_bounds_error,
+                "charts/learning_rate": optimizer.param_groups[0]["lr"],
+                "losses/value_loss": v_loss.item(),
+                "losses/policy_loss": pg_loss.item(),
+                "losses/entropy": entropy.item(),
+                "losses/old_approx_kl": old_approx_kl.item(),
+                "losses/approx_kl": approx_kl.item(),
+                "losses/clipfrac": torch.stack(clipfracs).mean().item(),
+                "losses/explained_variance": explained_variance(flat["values"], flat["returns"]),
+            }
+        )
+        run.evaluate(lambda: evaluate(actor, normalizer, eval_env, args.eval_episodes, args.seed))
+        run.end_iteration(next_obs)
+
+    return run.finish(
+        {"actor": actor.state_dict(), "critic": critic.state_dict(), "normalizer": normalizer.state_dict()}
+    )
+
+
+def main(argv=None):
+    # on --resume, the run's stored args (its preset and derived minibatch fields included) replace what
+    # parse_args made; an explicit flag that differs from them is refused by load_resume
+    args, resume = parse_args(argv), None
+    if args.resume:
+        args, *resume = load_resume(args.resume, argv)
+    check_args(args)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if args.eval_checkpoint:
+        agent, saved = load_checkpoint(args.eval_checkpoint, device)
+        returns = evaluate(agent.actor, agent.normalizer, make_env(saved.env_id), args.eval_episodes, args.seed)
+        print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
+        return SimpleNamespace(eval_returns=returns, agent=agent)
+    with stop_signals() as stop:
+        return train(args, device, resume, stop)
+
+
+# ============ run plumbing, the same text in every script: nothing below this line touches the algorithm ============
 CHECKPOINT = "checkpoint.pt"
 SCRIPT = os.path.basename(__file__)  # a checkpoint names the script that wrote it
 # flags a resumed run may change: none of them touches the mathematics or the run's outputs
 RESUME_MAY_CHANGE = ("resume", "progress_bar", "checkpoint_every", "track", "wandb_project_name", "wandb_entity")
 # what a MuJoCo env reads of the previous step before it steps (Ant's and Humanoid's xpos and xipos, for their
 # velocities): after mj_setState and mj_forward these would hold the restored step's kinematics, not the last one's
-MUJOCO_DERIVED = (
-    "xpos",
-    "xquat",
-    "xmat",
-    "xipos",
-    "ximat",
-    "subtree_com",
-    "cinert",
-    "cvel",
-    "cacc",
-    "cfrc_int",
-    "cfrc_ext",
-)
+MUJOCO_DERIVED = tuple("xpos xquat xmat xipos ximat subtree_com cinert cvel cacc cfrc_int cfrc_ext".split())
+# what a checkpoint keeps of a Run, by attribute name
+RUN_COUNTERS = ("global_step", "next_eval", "eval_returns", "eval_history", "last_return", "wandb_id")
+
+
+class Run:
+    """One training run's bookkeeping, apart from its algorithm: the run's name and folder, the env-step counter, the
+    evaluation and checkpoint schedules, the writer, wandb, the progress bar, the phase timings and the stop signal.
+    train() hands start() the objects a checkpoint must hold and calls end_iteration() after each of its iterations
+    (an update of PPO+, PPO or TRPO; one env step and its gradient step in SAC)."""
+
+    def __init__(self, args, resume=None, stop=None):
+        """A new run's name and folder, or the resumed one's (resume = (checkpoint, its path)); seeds every RNG.
+        stop is stop_signals()' dict: once a signal sets stop["signal"], the run checkpoints and exits."""
+        self.args, self.stop, self.timings = args, {} if stop is None else stop, {}
+        self.ckpt, self.ckpt_path = resume or (None, None)
+        if self.ckpt:
+            self.name, self.dir = self.ckpt["run_name"], os.path.dirname(self.ckpt_path)
+        else:
+            self.name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+            self.dir = f"runs/{self.name}"
+            self.ckpt_path = f"{self.dir}/{CHECKPOINT}"
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        torch.backends.cudnn.deterministic = args.torch_deterministic
+        self.global_step, self.next_eval, self.eval_returns, self.eval_history = 0, args.eval_every, [], []
+        self.last_return, self.wandb_id, self.last = float("nan"), None, False
+
+    def start(self, envs, eval_env, next_obs: np.ndarray, state: dict) -> np.ndarray:
+        """Takes the envs, the observation to act from and `state`, the algorithm's stateful objects by name (build()'s
+        agent, buffers, dicts of its own counters). On resume restores each of them, the envs, the counters and the RNGs
+        from the checkpoint; envs_restored is False where the envs were reset instead (not MuJoCo). Opens wandb and the
+        writer. Returns the observation to act from."""
+        self.envs, self.eval_env, self.state, self.envs_restored, elapsed = envs, eval_env, state, True, 0.0
+        if self.ckpt:  # the RNGs last, after build() drew from them
+            missing = [name for name in state if name not in self.ckpt]
+            if missing:
+                older = f"it holds no {', '.join(missing)}: a checkpoint of an older {SCRIPT}"
+                raise SystemExit(f"error: cannot resume from {self.ckpt_path!r}: {older}")
+            for name, obj in state.items():
+                set_state(obj, self.ckpt[name])
+            next_obs = set_vector_env_state(envs, self.ckpt["envs"])
+            self.envs_restored = all("mujoco" in env for env in self.ckpt["envs"]["envs"])
+            for k in RUN_COUNTERS:
+                setattr(self, k, self.ckpt[k])
+            elapsed = self.ckpt["elapsed"]
+            set_rng_states(self.ckpt["rng"])
+            print(f"resuming {self.dir} at step {self.global_step}", flush=True)
+        args = self.args
+        if args.track:
+            import wandb
+
+            self.wandb_id = wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=vars(args),
+                name=self.name,
+                save_code=True,
+                id=self.wandb_id,  # None: wandb makes a fresh run's id, and the checkpoint keeps it
+                resume="allow",
+            ).id
+        # on resume, the events the stopped run logged after its checkpoint are dropped: no step appears twice
+        self.writer = resumable_writer(self.dir, self.global_step if self.ckpt else None)
+        if not self.ckpt:
+            table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+            self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+        every = args.checkpoint_every
+        self.next_checkpoint = (self.global_step // every + 1) * every if every else None
+        self.start_time = time.time() - elapsed
+        return next_obs
+
+    def iterations(self, num_iterations: int, steps_per_iteration: int):
+        """The iterations left to run, counted from 0, each of steps_per_iteration env steps; `last` marks the final."""
+        total = num_iterations * steps_per_iteration
+        self.bar = tqdm(total=total, initial=self.global_step, disable=not self.args.progress_bar, unit="step")
+        for iteration in range(self.global_step // steps_per_iteration, num_iterations):
+            self.last = iteration == num_iterations - 1
+            yield iteration
+
+    @contextmanager
+    def timed(self, phase: str):
+        """Adds the wall time of the block to the phase's seconds since the last log (logged as time/{phase}_s)."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[phase] = self.timings.get(phase, 0.0) + time.perf_counter() - start
+
+    def elapsed(self) -> float:
+        """The run's wall time in seconds, its stopped segments' included."""
+        return time.time() - self.start_time
+
+    def sps(self) -> int:
+        return int(self.global_step / self.elapsed())
+
+    def count(self, env_steps: int, episodes) -> None:
+        """Logs each episode that ended, as (return, length, env steps into these env_steps), at the env step it ended
+        on, then counts the env steps."""
+        for ep_return, ep_length, steps_in in episodes:
+            self.writer.add_scalar("charts/episodic_return", ep_return, self.global_step + steps_in)
+            self.writer.add_scalar("charts/episodic_length", ep_length, self.global_step + steps_in)
+            self.last_return = ep_return
+        self.global_step += env_steps
+
+    def log(self, scalars: dict) -> None:
+        """Writes scalars, the phase timings since the last log and charts/SPS at the current env step."""
+        timings = {f"time/{phase}_s": seconds for phase, seconds in self.timings.items()}
+        for tag, value in {**scalars, **timings, "charts/SPS": self.sps()}.items():
+            self.writer.add_scalar(tag, value, self.global_step)
+        self.timings = {}
+        self.show()
+
+    def evaluate(self, policy_returns) -> None:
+        """Every --eval-every env steps and at the end: logs the mean and std of policy_returns(), the returns of the
+        deterministic evaluation episodes; without a progress bar, prints one line (benchmark.sh's logs)."""
+        if self.global_step < self.next_eval and not self.last:
+            return
+        self.eval_returns = policy_returns()
+        self.writer.add_scalar("eval/episodic_return", np.mean(self.eval_returns), self.global_step)
+        self.writer.add_scalar("eval/episodic_return_std", np.std(self.eval_returns), self.global_step)
+        self.eval_history.append((self.global_step, float(np.mean(self.eval_returns))))
+        if not self.args.progress_bar:
+            mean = np.mean(self.eval_returns)
+            print(f"global_step={self.global_step} eval/episodic_return={mean:.2f} SPS={self.sps()}", flush=True)
+        while self.next_eval <= self.global_step:
+            self.next_eval += self.args.eval_every
+        self.show()
+
+    def show(self) -> None:
+        """The progress bar: env steps, SPS, the last training episode's return and the last evaluation's."""
+        self.bar.update(self.global_step - self.bar.n)
+        last_eval = np.mean(self.eval_returns) if self.eval_returns else float("nan")
+        self.bar.set_postfix(SPS=self.sps(), ret=f"{self.last_return:.1f}", eval=f"{last_eval:.1f}")
+
+    def end_iteration(self, next_obs: np.ndarray) -> None:
+        """A checkpoint every --checkpoint-every env steps and when a signal asks to stop; then, if one did, the exit
+        (130 or 143). The last iteration does neither: the run ends, and finish() follows."""
+        if self.last:
+            return
+        every = self.args.checkpoint_every
+        if self.stop or (every and self.global_step >= self.next_checkpoint):
+            self.write_checkpoint(next_obs)
+            while every and self.next_checkpoint <= self.global_step:
+                self.next_checkpoint += every
+        if self.stop:
+            name = signal.Signals(self.stop["signal"]).name
+            print(f"stopped by {name} at step {self.global_step}: go on with --resume {self.dir}", file=sys.stderr)
+            self.close()
+            raise SystemExit(128 + self.stop["signal"])
+
+    def write_checkpoint(self, next_obs: np.ndarray) -> None:
+        start = time.perf_counter()
+        self.writer.flush()  # the events up to this step are on disk before the checkpoint that purges the later ones
+        save_atomic(
+            {
+                "script": SCRIPT,
+                "args": asdict(self.args),
+                "run_name": self.name,
+                **{k: getattr(self, k) for k in RUN_COUNTERS},
+                "elapsed": self.elapsed(),
+                **{name: state_of(obj) for name, obj in self.state.items()},
+                "envs": vector_env_state(self.envs, next_obs),
+                "rng": rng_states(),
+            },
+            self.ckpt_path,
+        )
+        size, seconds = os.path.getsize(self.ckpt_path) / 1e6, time.perf_counter() - start
+        tqdm.write(f"checkpoint at step {self.global_step}: {self.ckpt_path}, {size:.1f} MB in {seconds:.2f} s")
+
+    def finish(self, model: dict) -> SimpleNamespace:
+        """With --save-model, saves model (state dicts) with the args, the env steps and the last evaluation's mean
+        return to runs/{run_name}/{exp_name}.cleanrl_model. Closes everything, removes the completed run's checkpoint
+        (nothing is left to resume) and returns the run's outcome and the algorithm's objects, by start()'s names."""
+        if self.args.save_model:
+            path = f"{self.dir}/{self.args.exp_name}.cleanrl_model"
+            saved = {"global_step": self.global_step, "eval_return": float(np.mean(self.eval_returns))}
+            torch.save({"args": asdict(self.args), **model, **saved}, path)
+            print(f"model saved to {path}")
+        self.close()
+        if os.path.exists(self.ckpt_path):
+            os.remove(self.ckpt_path)
+        outcome = dict(eval_returns=self.eval_returns, eval_history=self.eval_history, global_step=self.global_step)
+        return SimpleNamespace(run_dir=self.dir, args=self.args, **outcome, **self.state)
+
+    def close(self) -> None:
+        self.bar.close()
+        self.envs.close()
+        self.eval_env.close()
+        self.writer.close()
+        if self.args.track:
+            import wandb
+
+            wandb.finish()
 
 
 def load_torch_file(path: str, what: str, device="cpu") -> dict:
@@ -576,6 +878,33 @@ def save_atomic(obj: dict, path: str) -> None:
         os.fsync(dir_fd)  # the rename itself survives a crash of the machine
     finally:
         os.close(dir_fd)
+
+
+def state_of(obj):
+    """A stateful object as plain data: build()'s namespace entry by entry, keeping what has a state (networks,
+    optimisers, normalisers, tensors; the rest build() makes again from the args); a dict of the algorithm's own
+    counters as it is; anything else by its state_dict()."""
+    if isinstance(obj, SimpleNamespace):
+        return {k: state_of(v) for k, v in vars(obj).items() if hasattr(v, "state_dict") or torch.is_tensor(v)}
+    if isinstance(obj, dict):
+        return {k: v.detach().clone() if torch.is_tensor(v) else v for k, v in obj.items()}
+    return obj.state_dict() if hasattr(obj, "state_dict") else obj.detach().clone()
+
+
+def set_state(obj, state) -> None:
+    """Restores state_of(obj) into obj, in place."""
+    if isinstance(obj, SimpleNamespace):
+        for k, v in vars(obj).items():
+            if hasattr(v, "state_dict") or torch.is_tensor(v):
+                set_state(v, state[k])
+    elif isinstance(obj, dict):
+        obj.clear()
+        obj.update(state)
+    elif hasattr(obj, "load_state_dict"):
+        obj.load_state_dict(state)
+    else:
+        with torch.no_grad():
+            obj.copy_(state)
 
 
 def numpy_rng_state(rng) -> dict:
@@ -699,25 +1028,6 @@ def set_vector_env_state(envs: gym.vector.SyncVectorEnv, state: dict) -> np.ndar
     return obs
 
 
-def agent_state(agent: SimpleNamespace) -> dict:
-    """The state of every network, optimiser, normaliser and tensor of build()'s agent; the rest (None, numbers
-    and lists of parameters) is rebuilt by build() from the args."""
-    return {
-        k: v.state_dict() if hasattr(v, "state_dict") else v.detach().clone()
-        for k, v in vars(agent).items()
-        if hasattr(v, "state_dict") or torch.is_tensor(v)
-    }
-
-
-def set_agent_state(agent: SimpleNamespace, state: dict) -> None:
-    for k, v in vars(agent).items():
-        if hasattr(v, "load_state_dict"):
-            v.load_state_dict(state[k])
-        elif torch.is_tensor(v):
-            with torch.no_grad():
-                v.copy_(state[k])
-
-
 def load_resume(path: str, argv) -> tuple:
     """--resume PATH (a checkpoint, or a run folder holding one) -> (the run's stored args, with only the flags of
     RESUME_MAY_CHANGE taken from the command line; the checkpoint; its path). Any other flag given on the command
@@ -758,7 +1068,7 @@ def resumable_writer(run_dir: str, checkpoint_step: Optional[int]) -> SummaryWri
 
 @contextmanager
 def stop_signals():
-    """SIGTERM and SIGINT set stop["signal"]; the loop checkpoints and exits at its next update boundary."""
+    """SIGTERM and SIGINT set stop["signal"]; the run checkpoints and exits at the end of its current iteration."""
     stop = {}
     previous = {
         s: signal.signal(s, lambda signum, frame: stop.setdefault("signal", signum))
@@ -769,260 +1079,6 @@ def stop_signals():
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-
-
-# ---------------------------------------------------------------- training
-@contextmanager
-def timed(timings: dict, key: str):
-    """Adds the wall time of the block to timings[key] (logged as time/{key}_s)."""
-    start = time.perf_counter()
-    try:
-        yield
-    finally:
-        timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
-
-
-def main(argv=None):
-    # on --resume, the run's stored args (its preset and derived minibatch fields included) replace what
-    # parse_args made; an explicit flag that differs from them is refused by load_resume
-    args, resume = parse_args(argv), None
-    if args.resume:
-        args, *resume = load_resume(args.resume, argv)
-    check_args(args)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    if args.eval_checkpoint:
-        agent, saved, _ = load_checkpoint(args.eval_checkpoint, device)
-        returns = evaluate(agent.actor, agent.normalizer, make_env(saved.env_id), args.eval_episodes, args.seed)
-        print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
-        return SimpleNamespace(eval_returns=returns, normalizer=agent.normalizer)
-    with stop_signals() as stop:
-        return train(args, device, resume, stop)
-
-
-def train(args: Args, device, resume=None, stop=None):
-    """Trains from scratch, or from resume = (checkpoint, its path) on; stop["signal"] (stop_signals()) ends the
-    run at the next update boundary with a checkpoint."""
-    ckpt, ckpt_path = resume or (None, None)
-    stop = {} if stop is None else stop
-    if ckpt:
-        run_name, run_dir = ckpt["run_name"], os.path.dirname(ckpt_path)
-    else:
-        run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run_dir = f"runs/{run_name}"
-        ckpt_path = f"{run_dir}/{CHECKPOINT}"
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-
-    envs = make_vector_env(args.env_id, args.num_envs)
-    eval_env = make_eval_env(args, run_name)
-    agent = build(args, envs.single_observation_space.shape[0], envs.single_action_space, device)
-    actor, critic, optimizer, normalizer = agent.actor, agent.critic, agent.optimizer, agent.normalizer
-    global_step, next_eval, eval_returns, eval_history = 0, args.eval_every, [], []
-    last_return, elapsed, wandb_id = float("nan"), 0.0, None
-    raw_obs, _ = envs.reset(seed=args.seed)
-    next_obs = normalizer.observation(raw_obs, update=True)
-    if ckpt:  # everything the run had at its checkpoint; the RNGs last, after build() drew from them
-        set_agent_state(agent, ckpt["agent"])  # the networks, Adam and the normaliser's statistics and returns
-        next_obs = set_vector_env_state(envs, ckpt["envs"])  # the normalised observation to act from
-        if not all("mujoco" in s for s in ckpt["envs"]["envs"]):  # reset instead: a raw obs, no return so far
-            next_obs = normalizer.observation(next_obs, update=True)
-            normalizer.returns[:] = 0.0
-        global_step, next_eval, eval_returns, eval_history = (
-            ckpt[k] for k in ("global_step", "next_eval", "eval_returns", "eval_history")
-        )
-        last_return, elapsed, wandb_id = ckpt["last_return"], ckpt["elapsed"], ckpt["wandb_id"]
-        set_rng_states(ckpt["rng"])
-        print(f"resuming {run_dir} at step {global_step}", flush=True)
-
-    if args.track:
-        import wandb
-
-        # a fresh run's id is made by wandb (wandb.util.generate_id is gone from wandb 0.31); the checkpoint keeps it
-        wandb_id = wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-            id=wandb_id,
-            resume="allow",
-        ).id
-    # on resume, the events the stopped run logged after its checkpoint are dropped: no step appears twice
-    writer = resumable_writer(run_dir, global_step if ckpt else None)
-    if not ckpt:
-        writer.add_text(
-            "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-        )
-
-    def write_checkpoint():
-        start = time.perf_counter()
-        writer.flush()  # the events up to this step are on disk before the checkpoint that purges the later ones
-        save_atomic(
-            {
-                "script": SCRIPT,
-                "args": asdict(args),
-                "run_name": run_name,
-                "wandb_id": wandb_id,
-                "global_step": global_step,
-                "next_eval": next_eval,
-                "eval_returns": eval_returns,
-                "eval_history": eval_history,
-                "last_return": last_return,
-                "elapsed": time.time() - start_time,
-                "agent": agent_state(agent),
-                "envs": vector_env_state(envs, next_obs),
-                "rng": rng_states(),
-            },
-            ckpt_path,
-        )
-        size = os.path.getsize(ckpt_path) / 1e6
-        tqdm.write(
-            f"checkpoint at step {global_step}: {ckpt_path}, {size:.1f} MB in {time.perf_counter() - start:.2f} s"
-        )
-
-    def close():
-        bar.close()
-        envs.close()
-        eval_env.close()
-        writer.close()
-        if args.track:
-            wandb.finish()
-
-    steps_per_env = args.num_steps // args.num_envs
-    num_iterations = args.total_timesteps // args.num_steps
-    every = args.checkpoint_every
-    next_checkpoint = (global_step // every + 1) * every if every else None
-    start_time = time.time() - elapsed
-    bar = tqdm(total=num_iterations * args.num_steps, initial=global_step, disable=not args.progress_bar, unit="step")
-
-    # the learning rate is annealed by iteration: a resumed run's first iteration sets the one it would have had
-    for iteration in range(global_step // args.num_steps + 1, num_iterations + 1):
-        timings = {}
-        if args.anneal_lr:
-            optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
-
-        # ---- rollout with the current policy
-        with timed(timings, "rollout"):
-            D, next_obs, episodes = collect_rollout(envs, actor, normalizer, next_obs, steps_per_env, device)
-        for ep_return, ep_length, steps_in in episodes:
-            writer.add_scalar("charts/episodic_return", ep_return, global_step + steps_in)
-            writer.add_scalar("charts/episodic_length", ep_length, global_step + steps_in)
-            last_return = ep_return
-        global_step += args.num_steps
-
-        with timed(timings, "update"):
-            # ---- old log-probs, values and GAE of the batch, in one pass each
-            with torch.no_grad():
-                D["logp"] = gaussian_log_prob(*actor(D["obs"]), D["actions"])
-                D["values"], next_values = bootstrap_values(
-                    critic, D["obs"], D["next_obs"], D["terminations"], D["dones"]
-                )
-                D["advantages"], D["returns"] = gae(
-                    D["rewards"], D["values"], next_values, D["terminations"], D["dones"], args.gamma, args.gae_lambda
-                )
-            flat = {k: v.reshape(args.num_steps, *v.shape[2:]) for k, v in D.items()}
-
-            # ---- K epochs of minibatch updates of the joint loss (CleanRL)
-            clipfracs = []
-            for epoch in range(args.update_epochs):
-                perm = torch.randperm(args.num_steps, device=device)
-                for start in range(0, args.num_steps, args.minibatch_size):
-                    idx = perm[start : start + args.minibatch_size]
-                    mb = {k: flat[k][idx] for k in ("obs", "actions", "logp", "values", "advantages", "returns")}
-                    mean, log_std = actor(mb["obs"])
-                    newlogp = gaussian_log_prob(mean, log_std, mb["actions"])
-                    pg_loss, old_approx_kl, approx_kl, clipfrac = ppo_policy_loss(
-                        newlogp, mb["logp"], mb["advantages"], args.clip_coef, args.norm_adv
-                    )
-                    newvalues = critic(mb["obs"])
-                    v_loss = value_loss(newvalues, mb["values"], mb["returns"], args.clip_coef, args.clip_vloss)
-                    entropy = gaussian_entropy(log_std).mean()
-                    loss = pg_loss - args.ent_coef * entropy + args.vf_coef * v_loss
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    nn.utils.clip_grad_norm_(agent.params, args.max_grad_norm)
-                    optimizer.step()
-                    clipfracs.append(clipfrac)
-                if args.target_kl is not None and approx_kl.item() > args.target_kl:
-                    break
-
-        # ---- logging (CleanRL keys), once per update so the hot loops never call .item()
-        scalars = {
-            "charts/learning_rate": optimizer.param_groups[0]["lr"],
-            "losses/value_loss": v_loss.item(),
-            "losses/policy_loss": pg_loss.item(),
-            "losses/entropy": entropy.item(),
-            "losses/old_approx_kl": old_approx_kl.item(),
-            "losses/approx_kl": approx_kl.item(),
-            "losses/clipfrac": torch.stack(clipfracs).mean().item(),
-            "losses/explained_variance": explained_variance(flat["values"], flat["returns"]),
-            **{f"time/{phase}_s": seconds for phase, seconds in timings.items()},
-            "charts/SPS": int(global_step / (time.time() - start_time)),
-        }
-        for tag, value in scalars.items():
-            writer.add_scalar(tag, value, global_step)
-
-        # ---- deterministic evaluation on a separate env, normaliser frozen
-        if global_step >= next_eval or iteration == num_iterations:
-            eval_returns = evaluate(actor, normalizer, eval_env, args.eval_episodes, args.seed)
-            writer.add_scalar("eval/episodic_return", np.mean(eval_returns), global_step)
-            writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
-            eval_history.append((global_step, float(np.mean(eval_returns))))
-            if not args.progress_bar:  # without a bar, one line per evaluation (benchmark.sh's logs)
-                print(
-                    f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
-                    f"SPS={int(global_step / (time.time() - start_time))}",
-                    flush=True,
-                )
-            while next_eval <= global_step:
-                next_eval += args.eval_every
-        bar.update(args.num_steps)
-        last_eval = np.mean(eval_returns) if eval_returns else float("nan")
-        bar.set_postfix(SPS=scalars["charts/SPS"], ret=f"{last_return:.1f}", eval=f"{last_eval:.1f}")
-
-        # ---- a checkpoint at the update boundary: every --checkpoint-every steps, and when stopped by a signal
-        if iteration < num_iterations and (stop or (every and global_step >= next_checkpoint)):
-            write_checkpoint()
-            while every and next_checkpoint <= global_step:
-                next_checkpoint += every
-        if stop and iteration < num_iterations:
-            name = signal.Signals(stop["signal"]).name
-            print(
-                f"stopped by {name} at step {global_step}: go on with --resume {run_dir}", file=sys.stderr, flush=True
-            )
-            close()
-            raise SystemExit(128 + stop["signal"])
-
-    if args.save_model:
-        model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
-        torch.save(
-            {
-                "args": asdict(args),
-                "actor": actor.state_dict(),
-                "critic": critic.state_dict(),
-                "normalizer": normalizer.state_dict(),
-                "global_step": global_step,
-                "eval_return": float(np.mean(eval_returns)),
-            },
-            model_path,
-        )
-        print(f"model saved to {model_path}")
-    close()
-    if os.path.exists(ckpt_path):  # the run is complete: nothing is left to resume (--save-model keeps the agent)
-        os.remove(ckpt_path)
-    return SimpleNamespace(
-        run_dir=run_dir,
-        actor=actor,
-        critic=critic,
-        normalizer=normalizer,
-        eval_returns=eval_returns,
-        eval_history=eval_history,
-        global_step=global_step,
-        args=args,
-    )
 
 
 if __name__ == "__main__":

@@ -56,7 +56,7 @@ class Args:
     progress_bar: bool = True
     """whether to show a progress bar with step, SPS and the last return; without it, one line per evaluation"""
     checkpoint_every: int = 100000
-    """write `runs/{run_name}/checkpoint.pt` every this many env steps, at an update boundary (0: only when stopped)"""
+    """write `runs/{run_name}/checkpoint.pt` every this many env steps, after an iteration (0: only when stopped)"""
     resume: Optional[str] = None
     """a checkpoint, or a run folder holding one: go on with that run where it stopped, with its own flags"""
 
@@ -363,9 +363,20 @@ def soft_gae(q_taken, alpha_logp, rewards, values, next_values, terminations, do
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
-    """1 - Var(target - predicted) / Var(target), as CleanRL logs it (nan when the target is constant)."""
-    var = target.var()
-    return float("nan") if var == 0 else (1.0 - (target - predicted).var() / var).item()
+    """1 - Var(target - predicted) / Var(target) over the batch, as CleanRL logs it; nan where the target is constant.
+    Var is the population variance, in float64: the ratio is the same for the unbiased one, and float64 keeps the
+    float32 roundings of a large sum out of it."""
+    predicted, target = predicted.double(), target.double()
+    var = target.var(correction=0)
+    return float("nan") if var == 0 else (1.0 - (target - predicted).var(correction=0) / var).item()
+
+
+def out_of_bounds(x: torch.Tensor) -> tuple:
+    """Fig. 2b: of the policy's actions x, in the Box's normalised units where the Box is [-1, 1], the share of
+    components outside it and the mean distance |x - clip(x, -1, 1)| over all components (those inside count 0, so
+    it is E|x - clip(x)|, what clipping moves a component by on average). Bounded (tanh) actions give 0 and 0."""
+    excess = (x.abs() - 1.0).clamp_min(0.0)
+    return (excess > 0).float().mean().item(), excess.mean().item()
 
 
 def critic_minibatches(buffer_len: int, minibatch_size: int, min_minibatches: int, device) -> torch.Tensor:
@@ -393,6 +404,8 @@ def ppo_policy_loss(newlogp, oldlogp, advantages, clip_coef: float):
 class ReplayBuffer:
     """The critic's FIFO replay buffer B of (s, a, r, s', terminated), a = the policy action x (Algorithm 1 line 7)."""
 
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations")
+
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
         self.capacity, self.size, self.pos = capacity, 0, 0
         self.obs = torch.zeros(capacity, obs_dim, device=device)
@@ -413,8 +426,6 @@ class ReplayBuffer:
             store[idx] = value
         self.pos = (self.pos + len(obs)) % self.capacity
         self.size = min(self.size + len(obs), self.capacity)
-
-    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations")
 
     def fields(self):
         return tuple(getattr(self, name) for name in self.FIELDS)
@@ -529,29 +540,343 @@ def load_checkpoint(path: str, device):
     env.close()
     agent.actor.load_state_dict(ckpt["actor"])
     agent.critics.load_state_dict(ckpt["critics"])
-    return agent, saved, ckpt
+    return agent, saved
 
 
-# ---------------------------------------------------------------- checkpoints: a stopped run goes on exactly
+# ---------------------------------------------------------------- training
+def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
+    """Algorithm 1 for --total-timesteps env steps, from scratch or from resume = (checkpoint, its path) on; a signal
+    in stop (stop_signals()) ends the run after its current update, with a checkpoint."""
+    run = Run(args, resume, stop)  # the run's name and folder, its counters, writer and checkpoints; seeds every RNG
+    envs, eval_env = make_vector_env(args.env_id, args.num_envs), make_eval_env(args, run.name)
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    agent = build(args, obs_dim, envs.single_action_space, device)
+    actor, critics, log_alpha = agent.actor, agent.critics, agent.log_alpha
+    target_entropy = -args.target_entropy_scale * act_dim
+    buffer = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
+    next_obs, _ = envs.reset(seed=args.seed)
+    next_obs = run.start(envs, eval_env, next_obs, {"agent": agent, "buffer": buffer})  # on resume: all restored
+    steps_per_env = args.num_steps // args.num_envs
+
+    for _ in run.iterations(args.total_timesteps // args.num_steps, args.num_steps):
+        # ---- rollout (Algorithm 1 lines 2-9): D is this rollout, B keeps the last buffer_size transitions
+        with run.timed("rollout"):
+            D, next_obs, episodes = collect_rollout(envs, actor, next_obs, steps_per_env, device)
+            flat = {k: v.reshape(args.num_steps, *v.shape[2:]) for k, v in D.items()}
+            if not args.off_policy_critic:
+                buffer.clear()
+            buffer.add(flat["obs"], flat["actions"], flat["rewards"], flat["next_obs"], flat["terminations"])
+        run.count(args.num_steps, episodes)
+
+        for epoch in range(args.update_epochs):
+            # ---- critic pass over B (Algorithm 1 lines 11-15). N_c is not the paper's: len(B) // minibatch
+            # minibatches, and at least --min-critic-minibatches drawn with replacement while B is small (authors)
+            alpha = log_alpha.detach().exp()  # the temperature in effect: tuned, fixed, or 0 (--no-entropy)
+            minibatches = critic_minibatches(len(buffer), args.minibatch_size, args.min_critic_minibatches, device)
+            with run.timed("critic"):
+                for idx in minibatches:
+                    obs_b, act_b, rew_b, next_obs_b, term_b = buffer.get(idx)
+                    targets = critic_targets(
+                        critics, actor, next_obs_b, rew_b, term_b, args.gamma, alpha, args.min_target
+                    )
+                    q_values = critics(obs_b, act_b)
+                    qf_loss = F.mse_loss(q_values, targets, reduction="none").mean(1).sum()
+                    agent.critic_optimizer.zero_grad(set_to_none=True)
+                    qf_loss.backward()
+                    agent.critic_optimizer.step()
+
+            # ---- soft advantages on D (Algorithm 1 lines 17-19, eq. 5 and soft GAE) with the updated critics.
+            # Departure: once per epoch, with the actor as the epoch starts, not inside the actor loop (as the
+            # authors' code). The soft reward's alpha log pi(a_t|s_t) is the behaviour policy's, stored at collection
+            # (as the authors do): the surrogate (eq. 3) estimates the advantage of the policy that collected D
+            with run.timed("advantage"), torch.no_grad():
+                soft_v = partial(soft_values, critics, actor, alpha=alpha, num_samples=args.num_action_samples)
+                values, next_values = bootstrap_values(soft_v, D["obs"], D["next_obs"], D["terminations"], D["dones"])
+                alpha_logp = alpha * D["logp"]
+                q_taken = critics(D["obs"], D["actions"]).mean(0)
+                gae_inputs = (q_taken, alpha_logp, D["rewards"], values, next_values, D["terminations"], D["dones"])
+                advantages = soft_gae(*gae_inputs, args.gamma, args.gae_lambda).reshape(-1)
+
+            # ---- actor pass over D (Algorithm 1 lines 16-21): one shuffled pass of minibatches, not draws from U(D).
+            # Departure: no gamma_t weight in the objective of line 20 (as PPO implementations generally). After each
+            # actor step, one temperature step of SAC's loss (§4.4) on a fresh sample's entropy, not in Algorithm 1
+            with run.timed("actor"):
+                perm = torch.randperm(args.num_steps, device=device)
+                for start in range(0, args.num_steps, args.minibatch_size):
+                    idx = perm[start : start + args.minibatch_size]
+                    mean, log_std = actor(flat["obs"][idx])
+                    newlogp = actor.log_prob(mean, log_std, flat["u"][idx])
+                    pg_loss, approx_kl, clipfrac = ppo_policy_loss(
+                        newlogp, flat["logp"][idx], advantages[idx], args.clip_coef
+                    )
+                    agent.actor_optimizer.zero_grad(set_to_none=True)
+                    pg_loss.backward()
+                    nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+                    agent.actor_optimizer.step()
+                    with torch.no_grad():
+                        u_fresh = mean + log_std.exp() * torch.randn_like(mean)
+                        entropy = -actor.log_prob(mean, log_std, u_fresh).mean()
+                    if agent.alpha_optimizer is not None:
+                        alpha_loss = log_alpha * (entropy - target_entropy)
+                        agent.alpha_optimizer.zero_grad(set_to_none=True)
+                        alpha_loss.backward()
+                        agent.alpha_optimizer.step()
+                        with torch.no_grad():
+                            log_alpha.clamp_(min=math.log(args.alpha_min))
+
+        # ---- how well the critics fit D after the last critic pass: Q-bar(s_t, a_t) against the soft return
+        # G_t = r_t - alpha log pi_t + gamma (1 - term_t) G_{t+1}, bootstrapped from V at cuts (soft GAE at lam = 1)
+        with torch.no_grad():
+            soft_return = values + soft_gae(*gae_inputs, args.gamma, 1.0)
+
+        # ---- log (CleanRL's keys, once per update: the hot loops never call .item()), evaluate, checkpoint
+        critic_steps = args.update_epochs * len(minibatches)
+        out_of_bounds_fraction, out_of_bounds_error = out_of_bounds(flat["actions"])  # 0, 0 for the tanh actor
+        run.log(
+            {
+                "charts/out_of_bounds_fraction": out_of_bounds_fraction,
+                "charts/out_of_bounds_error": out_of_bounds_error,
+                "losses/explained_variance": explained_variance(q_taken, soft_return),
+                "charts/critic_minibatches": len(minibatches),
+                "charts/learning_rate": args.learning_rate,
+                "charts/buffer_size": len(buffer),
+                "losses/qf_loss": qf_loss.item() / args.num_critics,
+                "losses/qf_values": q_values.mean().item(),
+                "losses/policy_loss": pg_loss.item(),
+                "losses/approx_kl": approx_kl.item(),
+                "losses/clipfrac": clipfrac.item(),
+                "losses/entropy": entropy.item(),
+                "losses/alpha": log_alpha.exp().item(),
+                "losses/advantage_mean": advantages.mean().item(),
+                "losses/advantage_std": advantages.std().item(),
+                **({"losses/alpha_loss": alpha_loss.item()} if agent.alpha_optimizer is not None else {}),
+                "time/critic_step_ms": 1000 * run.timings["critic"] / critic_steps,
+            }
+        )
+        run.evaluate(lambda: evaluate(actor, eval_env, args.eval_episodes, args.seed, device))
+        run.end_iteration(next_obs)
+
+    # -inf log alpha with --no-entropy: alpha = exp(log alpha) = 0
+    return run.finish({"actor": actor.state_dict(), "critics": critics.state_dict(), "log_alpha": log_alpha.detach()})
+
+
+def main(argv=None):
+    args, resume = tyro.cli(Args, args=argv), None
+    if args.resume:
+        args, *resume = load_resume(args.resume, argv)
+    check_args(args)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if args.eval_checkpoint:
+        agent, saved = load_checkpoint(args.eval_checkpoint, device)
+        returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed, device)
+        print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
+        return SimpleNamespace(eval_returns=returns, agent=agent)
+    with stop_signals() as stop:
+        return train(args, device, resume, stop)
+
+
+# ============ run plumbing, the same text in every script: nothing below this line touches the algorithm ============
 CHECKPOINT = "checkpoint.pt"
 SCRIPT = os.path.basename(__file__)  # a checkpoint names the script that wrote it
 # flags a resumed run may change: none of them touches the mathematics or the run's outputs
 RESUME_MAY_CHANGE = ("resume", "progress_bar", "checkpoint_every", "track", "wandb_project_name", "wandb_entity")
 # what a MuJoCo env reads of the previous step before it steps (Ant's and Humanoid's xpos and xipos, for their
 # velocities): after mj_setState and mj_forward these would hold the restored step's kinematics, not the last one's
-MUJOCO_DERIVED = (
-    "xpos",
-    "xquat",
-    "xmat",
-    "xipos",
-    "ximat",
-    "subtree_com",
-    "cinert",
-    "cvel",
-    "cacc",
-    "cfrc_int",
-    "cfrc_ext",
-)
+MUJOCO_DERIVED = tuple("xpos xquat xmat xipos ximat subtree_com cinert cvel cacc cfrc_int cfrc_ext".split())
+# what a checkpoint keeps of a Run, by attribute name
+RUN_COUNTERS = ("global_step", "next_eval", "eval_returns", "eval_history", "last_return", "wandb_id")
+
+
+class Run:
+    """One training run's bookkeeping, apart from its algorithm: the run's name and folder, the env-step counter, the
+    evaluation and checkpoint schedules, the writer, wandb, the progress bar, the phase timings and the stop signal.
+    train() hands start() the objects a checkpoint must hold and calls end_iteration() after each of its iterations
+    (an update of PPO+, PPO or TRPO; one env step and its gradient step in SAC)."""
+
+    def __init__(self, args, resume=None, stop=None):
+        """A new run's name and folder, or the resumed one's (resume = (checkpoint, its path)); seeds every RNG.
+        stop is stop_signals()' dict: once a signal sets stop["signal"], the run checkpoints and exits."""
+        self.args, self.stop, self.timings = args, {} if stop is None else stop, {}
+        self.ckpt, self.ckpt_path = resume or (None, None)
+        if self.ckpt:
+            self.name, self.dir = self.ckpt["run_name"], os.path.dirname(self.ckpt_path)
+        else:
+            self.name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+            self.dir = f"runs/{self.name}"
+            self.ckpt_path = f"{self.dir}/{CHECKPOINT}"
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        torch.backends.cudnn.deterministic = args.torch_deterministic
+        self.global_step, self.next_eval, self.eval_returns, self.eval_history = 0, args.eval_every, [], []
+        self.last_return, self.wandb_id, self.last = float("nan"), None, False
+
+    def start(self, envs, eval_env, next_obs: np.ndarray, state: dict) -> np.ndarray:
+        """Takes the envs, the observation to act from and `state`, the algorithm's stateful objects by name (build()'s
+        agent, buffers, dicts of its own counters). On resume restores each of them, the envs, the counters and the RNGs
+        from the checkpoint; envs_restored is False where the envs were reset instead (not MuJoCo). Opens wandb and the
+        writer. Returns the observation to act from."""
+        self.envs, self.eval_env, self.state, self.envs_restored, elapsed = envs, eval_env, state, True, 0.0
+        if self.ckpt:  # the RNGs last, after build() drew from them
+            missing = [name for name in state if name not in self.ckpt]
+            if missing:
+                older = f"it holds no {', '.join(missing)}: a checkpoint of an older {SCRIPT}"
+                raise SystemExit(f"error: cannot resume from {self.ckpt_path!r}: {older}")
+            for name, obj in state.items():
+                set_state(obj, self.ckpt[name])
+            next_obs = set_vector_env_state(envs, self.ckpt["envs"])
+            self.envs_restored = all("mujoco" in env for env in self.ckpt["envs"]["envs"])
+            for k in RUN_COUNTERS:
+                setattr(self, k, self.ckpt[k])
+            elapsed = self.ckpt["elapsed"]
+            set_rng_states(self.ckpt["rng"])
+            print(f"resuming {self.dir} at step {self.global_step}", flush=True)
+        args = self.args
+        if args.track:
+            import wandb
+
+            self.wandb_id = wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=vars(args),
+                name=self.name,
+                save_code=True,
+                id=self.wandb_id,  # None: wandb makes a fresh run's id, and the checkpoint keeps it
+                resume="allow",
+            ).id
+        # on resume, the events the stopped run logged after its checkpoint are dropped: no step appears twice
+        self.writer = resumable_writer(self.dir, self.global_step if self.ckpt else None)
+        if not self.ckpt:
+            table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+            self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+        every = args.checkpoint_every
+        self.next_checkpoint = (self.global_step // every + 1) * every if every else None
+        self.start_time = time.time() - elapsed
+        return next_obs
+
+    def iterations(self, num_iterations: int, steps_per_iteration: int):
+        """The iterations left to run, counted from 0, each of steps_per_iteration env steps; `last` marks the final."""
+        total = num_iterations * steps_per_iteration
+        self.bar = tqdm(total=total, initial=self.global_step, disable=not self.args.progress_bar, unit="step")
+        for iteration in range(self.global_step // steps_per_iteration, num_iterations):
+            self.last = iteration == num_iterations - 1
+            yield iteration
+
+    @contextmanager
+    def timed(self, phase: str):
+        """Adds the wall time of the block to the phase's seconds since the last log (logged as time/{phase}_s)."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[phase] = self.timings.get(phase, 0.0) + time.perf_counter() - start
+
+    def elapsed(self) -> float:
+        """The run's wall time in seconds, its stopped segments' included."""
+        return time.time() - self.start_time
+
+    def sps(self) -> int:
+        return int(self.global_step / self.elapsed())
+
+    def count(self, env_steps: int, episodes) -> None:
+        """Logs each episode that ended, as (return, length, env steps into these env_steps), at the env step it ended
+        on, then counts the env steps."""
+        for ep_return, ep_length, steps_in in episodes:
+            self.writer.add_scalar("charts/episodic_return", ep_return, self.global_step + steps_in)
+            self.writer.add_scalar("charts/episodic_length", ep_length, self.global_step + steps_in)
+            self.last_return = ep_return
+        self.global_step += env_steps
+
+    def log(self, scalars: dict) -> None:
+        """Writes scalars, the phase timings since the last log and charts/SPS at the current env step."""
+        timings = {f"time/{phase}_s": seconds for phase, seconds in self.timings.items()}
+        for tag, value in {**scalars, **timings, "charts/SPS": self.sps()}.items():
+            self.writer.add_scalar(tag, value, self.global_step)
+        self.timings = {}
+        self.show()
+
+    def evaluate(self, policy_returns) -> None:
+        """Every --eval-every env steps and at the end: logs the mean and std of policy_returns(), the returns of the
+        deterministic evaluation episodes; without a progress bar, prints one line (benchmark.sh's logs)."""
+        if self.global_step < self.next_eval and not self.last:
+            return
+        self.eval_returns = policy_returns()
+        self.writer.add_scalar("eval/episodic_return", np.mean(self.eval_returns), self.global_step)
+        self.writer.add_scalar("eval/episodic_return_std", np.std(self.eval_returns), self.global_step)
+        self.eval_history.append((self.global_step, float(np.mean(self.eval_returns))))
+        if not self.args.progress_bar:
+            mean = np.mean(self.eval_returns)
+            print(f"global_step={self.global_step} eval/episodic_return={mean:.2f} SPS={self.sps()}", flush=True)
+        while self.next_eval <= self.global_step:
+            self.next_eval += self.args.eval_every
+        self.show()
+
+    def show(self) -> None:
+        """The progress bar: env steps, SPS, the last training episode's return and the last evaluation's."""
+        self.bar.update(self.global_step - self.bar.n)
+        last_eval = np.mean(self.eval_returns) if self.eval_returns else float("nan")
+        self.bar.set_postfix(SPS=self.sps(), ret=f"{self.last_return:.1f}", eval=f"{last_eval:.1f}")
+
+    def end_iteration(self, next_obs: np.ndarray) -> None:
+        """A checkpoint every --checkpoint-every env steps and when a signal asks to stop; then, if one did, the exit
+        (130 or 143). The last iteration does neither: the run ends, and finish() follows."""
+        if self.last:
+            return
+        every = self.args.checkpoint_every
+        if self.stop or (every and self.global_step >= self.next_checkpoint):
+            self.write_checkpoint(next_obs)
+            while every and self.next_checkpoint <= self.global_step:
+                self.next_checkpoint += every
+        if self.stop:
+            name = signal.Signals(self.stop["signal"]).name
+            print(f"stopped by {name} at step {self.global_step}: go on with --resume {self.dir}", file=sys.stderr)
+            self.close()
+            raise SystemExit(128 + self.stop["signal"])
+
+    def write_checkpoint(self, next_obs: np.ndarray) -> None:
+        start = time.perf_counter()
+        self.writer.flush()  # the events up to this step are on disk before the checkpoint that purges the later ones
+        save_atomic(
+            {
+                "script": SCRIPT,
+                "args": asdict(self.args),
+                "run_name": self.name,
+                **{k: getattr(self, k) for k in RUN_COUNTERS},
+                "elapsed": self.elapsed(),
+                **{name: state_of(obj) for name, obj in self.state.items()},
+                "envs": vector_env_state(self.envs, next_obs),
+                "rng": rng_states(),
+            },
+            self.ckpt_path,
+        )
+        size, seconds = os.path.getsize(self.ckpt_path) / 1e6, time.perf_counter() - start
+        tqdm.write(f"checkpoint at step {self.global_step}: {self.ckpt_path}, {size:.1f} MB in {seconds:.2f} s")
+
+    def finish(self, model: dict) -> SimpleNamespace:
+        """With --save-model, saves model (state dicts) with the args, the env steps and the last evaluation's mean
+        return to runs/{run_name}/{exp_name}.cleanrl_model. Closes everything, removes the completed run's checkpoint
+        (nothing is left to resume) and returns the run's outcome and the algorithm's objects, by start()'s names."""
+        if self.args.save_model:
+            path = f"{self.dir}/{self.args.exp_name}.cleanrl_model"
+            saved = {"global_step": self.global_step, "eval_return": float(np.mean(self.eval_returns))}
+            torch.save({"args": asdict(self.args), **model, **saved}, path)
+            print(f"model saved to {path}")
+        self.close()
+        if os.path.exists(self.ckpt_path):
+            os.remove(self.ckpt_path)
+        outcome = dict(eval_returns=self.eval_returns, eval_history=self.eval_history, global_step=self.global_step)
+        return SimpleNamespace(run_dir=self.dir, args=self.args, **outcome, **self.state)
+
+    def close(self) -> None:
+        self.bar.close()
+        self.envs.close()
+        self.eval_env.close()
+        self.writer.close()
+        if self.args.track:
+            import wandb
+
+            wandb.finish()
 
 
 def load_torch_file(path: str, what: str, device="cpu") -> dict:
@@ -582,6 +907,33 @@ def save_atomic(obj: dict, path: str) -> None:
         os.fsync(dir_fd)  # the rename itself survives a crash of the machine
     finally:
         os.close(dir_fd)
+
+
+def state_of(obj):
+    """A stateful object as plain data: build()'s namespace entry by entry, keeping what has a state (networks,
+    optimisers, normalisers, tensors; the rest build() makes again from the args); a dict of the algorithm's own
+    counters as it is; anything else by its state_dict()."""
+    if isinstance(obj, SimpleNamespace):
+        return {k: state_of(v) for k, v in vars(obj).items() if hasattr(v, "state_dict") or torch.is_tensor(v)}
+    if isinstance(obj, dict):
+        return {k: v.detach().clone() if torch.is_tensor(v) else v for k, v in obj.items()}
+    return obj.state_dict() if hasattr(obj, "state_dict") else obj.detach().clone()
+
+
+def set_state(obj, state) -> None:
+    """Restores state_of(obj) into obj, in place."""
+    if isinstance(obj, SimpleNamespace):
+        for k, v in vars(obj).items():
+            if hasattr(v, "state_dict") or torch.is_tensor(v):
+                set_state(v, state[k])
+    elif isinstance(obj, dict):
+        obj.clear()
+        obj.update(state)
+    elif hasattr(obj, "load_state_dict"):
+        obj.load_state_dict(state)
+    else:
+        with torch.no_grad():
+            obj.copy_(state)
 
 
 def numpy_rng_state(rng) -> dict:
@@ -705,25 +1057,6 @@ def set_vector_env_state(envs: gym.vector.SyncVectorEnv, state: dict) -> np.ndar
     return obs
 
 
-def agent_state(agent: SimpleNamespace) -> dict:
-    """The state of every network, optimiser, normaliser and tensor of build()'s agent; the rest (None, numbers
-    and lists of parameters) is rebuilt by build() from the args."""
-    return {
-        k: v.state_dict() if hasattr(v, "state_dict") else v.detach().clone()
-        for k, v in vars(agent).items()
-        if hasattr(v, "state_dict") or torch.is_tensor(v)
-    }
-
-
-def set_agent_state(agent: SimpleNamespace, state: dict) -> None:
-    for k, v in vars(agent).items():
-        if hasattr(v, "load_state_dict"):
-            v.load_state_dict(state[k])
-        elif torch.is_tensor(v):
-            with torch.no_grad():
-                v.copy_(state[k])
-
-
 def load_resume(path: str, argv) -> tuple:
     """--resume PATH (a checkpoint, or a run folder holding one) -> (the run's stored args, with only the flags of
     RESUME_MAY_CHANGE taken from the command line; the checkpoint; its path). Any other flag given on the command
@@ -764,7 +1097,7 @@ def resumable_writer(run_dir: str, checkpoint_step: Optional[int]) -> SummaryWri
 
 @contextmanager
 def stop_signals():
-    """SIGTERM and SIGINT set stop["signal"]; the loop checkpoints and exits at its next update boundary."""
+    """SIGTERM and SIGINT set stop["signal"]; the run checkpoints and exits at the end of its current iteration."""
     stop = {}
     previous = {
         s: signal.signal(s, lambda signum, frame: stop.setdefault("signal", signum))
@@ -775,292 +1108,6 @@ def stop_signals():
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-
-
-# ---------------------------------------------------------------- training
-@contextmanager
-def timed(timings: dict, key: str):
-    """Adds the wall time of the block to timings[key] (logged as time/{key}_s)."""
-    start = time.perf_counter()
-    try:
-        yield
-    finally:
-        timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
-
-
-def main(argv=None):
-    args, resume = tyro.cli(Args, args=argv), None
-    if args.resume:
-        args, *resume = load_resume(args.resume, argv)
-    check_args(args)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    if args.eval_checkpoint:
-        agent, saved, _ = load_checkpoint(args.eval_checkpoint, device)
-        returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed, device)
-        print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
-        return SimpleNamespace(eval_returns=returns)
-    with stop_signals() as stop:
-        return train(args, device, resume, stop)
-
-
-def train(args: Args, device, resume=None, stop=None):
-    """Trains from scratch, or from resume = (checkpoint, its path) on; stop["signal"] (stop_signals()) ends the
-    run at the next update boundary with a checkpoint."""
-    ckpt, ckpt_path = resume or (None, None)
-    stop = {} if stop is None else stop
-    if ckpt:
-        run_name, run_dir = ckpt["run_name"], os.path.dirname(ckpt_path)
-    else:
-        run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run_dir = f"runs/{run_name}"
-        ckpt_path = f"{run_dir}/{CHECKPOINT}"
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-
-    envs = make_vector_env(args.env_id, args.num_envs)
-    eval_env = make_eval_env(args, run_name)
-    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    agent = build(args, obs_dim, envs.single_action_space, device)
-    actor, critics, log_alpha = agent.actor, agent.critics, agent.log_alpha
-    target_entropy = -args.target_entropy_scale * act_dim
-    buffer = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
-    global_step, next_eval, eval_returns, eval_history = 0, args.eval_every, [], []
-    last_return, elapsed, wandb_id = float("nan"), 0.0, None
-    next_obs, _ = envs.reset(seed=args.seed)
-    if ckpt:  # everything the run had at its checkpoint; the RNGs last, after build() drew from them
-        set_agent_state(agent, ckpt["agent"])
-        buffer.load_state_dict(ckpt["buffer"])
-        next_obs = set_vector_env_state(envs, ckpt["envs"])
-        global_step, next_eval, eval_returns, eval_history = (
-            ckpt[k] for k in ("global_step", "next_eval", "eval_returns", "eval_history")
-        )
-        last_return, elapsed, wandb_id = ckpt["last_return"], ckpt["elapsed"], ckpt["wandb_id"]
-        set_rng_states(ckpt["rng"])
-        print(f"resuming {run_dir} at step {global_step}", flush=True)
-
-    if args.track:
-        import wandb
-
-        # a fresh run's id is made by wandb (wandb.util.generate_id is gone from wandb 0.31); the checkpoint keeps it
-        wandb_id = wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-            id=wandb_id,
-            resume="allow",
-        ).id
-    # on resume, the events the stopped run logged after its checkpoint are dropped: no step appears twice
-    writer = resumable_writer(run_dir, global_step if ckpt else None)
-    if not ckpt:
-        writer.add_text(
-            "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-        )
-
-    def write_checkpoint():
-        start = time.perf_counter()
-        writer.flush()  # the events up to this step are on disk before the checkpoint that purges the later ones
-        save_atomic(
-            {
-                "script": SCRIPT,
-                "args": asdict(args),
-                "run_name": run_name,
-                "wandb_id": wandb_id,
-                "global_step": global_step,
-                "next_eval": next_eval,
-                "eval_returns": eval_returns,
-                "eval_history": eval_history,
-                "last_return": last_return,
-                "elapsed": time.time() - start_time,
-                "agent": agent_state(agent),
-                "buffer": buffer.state_dict(),
-                "envs": vector_env_state(envs, next_obs),
-                "rng": rng_states(),
-            },
-            ckpt_path,
-        )
-        size = os.path.getsize(ckpt_path) / 1e6
-        tqdm.write(
-            f"checkpoint at step {global_step}: {ckpt_path}, {size:.1f} MB in {time.perf_counter() - start:.2f} s"
-        )
-
-    def close():
-        bar.close()
-        envs.close()
-        eval_env.close()
-        writer.close()
-        if args.track:
-            wandb.finish()
-
-    steps_per_env = args.num_steps // args.num_envs
-    num_iterations = args.total_timesteps // args.num_steps
-    every = args.checkpoint_every
-    next_checkpoint = (global_step // every + 1) * every if every else None
-    start_time = time.time() - elapsed
-    bar = tqdm(total=num_iterations * args.num_steps, initial=global_step, disable=not args.progress_bar, unit="step")
-
-    for iteration in range(global_step // args.num_steps + 1, num_iterations + 1):
-        timings = {}
-        # ---- rollout (Algorithm 1 lines 2-9): D is this rollout, B keeps the last buffer_size transitions
-        with timed(timings, "rollout"):
-            D, next_obs, episodes = collect_rollout(envs, actor, next_obs, steps_per_env, device)
-            flat = {k: v.reshape(args.num_steps, *v.shape[2:]) for k, v in D.items()}
-            if not args.off_policy_critic:
-                buffer.clear()
-            buffer.add(flat["obs"], flat["actions"], flat["rewards"], flat["next_obs"], flat["terminations"])
-        for ep_return, ep_length, steps_in in episodes:
-            writer.add_scalar("charts/episodic_return", ep_return, global_step + steps_in)
-            writer.add_scalar("charts/episodic_length", ep_length, global_step + steps_in)
-            last_return = ep_return
-        global_step += args.num_steps
-
-        # Algorithm 1 counts its epochs N_e, as its env steps; ours are --update-epochs
-        for epoch in range(args.update_epochs):
-            # ---- critic pass over B (Algorithm 1 lines 11-15). N_c is not the paper's: len(B) // minibatch
-            # minibatches, and at least --min-critic-minibatches drawn with replacement while B is small (authors)
-            alpha = log_alpha.detach().exp()  # the temperature in effect: tuned, fixed, or 0 (--no-entropy)
-            minibatches = critic_minibatches(len(buffer), args.minibatch_size, args.min_critic_minibatches, device)
-            with timed(timings, "critic"):
-                for idx in minibatches:
-                    obs_b, act_b, rew_b, next_obs_b, term_b = buffer.get(idx)
-                    targets = critic_targets(
-                        critics, actor, next_obs_b, rew_b, term_b, args.gamma, alpha, args.min_target
-                    )
-                    q_values = critics(obs_b, act_b)
-                    qf_loss = F.mse_loss(q_values, targets, reduction="none").mean(1).sum()
-                    agent.critic_optimizer.zero_grad(set_to_none=True)
-                    qf_loss.backward()
-                    agent.critic_optimizer.step()
-
-            # ---- soft advantages on D (Algorithm 1 lines 17-19, eq. 5 and soft GAE) with the updated critics.
-            # Departure: once per epoch, with the actor as the epoch starts, not inside the actor loop (as the
-            # authors' code). The soft reward's alpha log pi(a_t|s_t) is the behaviour policy's, stored at collection
-            # (as the authors do): the surrogate (eq. 3) estimates the advantage of the policy that collected D
-            with timed(timings, "advantage"), torch.no_grad():
-                soft_v = partial(soft_values, critics, actor, alpha=alpha, num_samples=args.num_action_samples)
-                values, next_values = bootstrap_values(soft_v, D["obs"], D["next_obs"], D["terminations"], D["dones"])
-                alpha_logp = alpha * D["logp"]
-                q_taken = critics(D["obs"], D["actions"]).mean(0)
-                gae_inputs = (q_taken, alpha_logp, D["rewards"], values, next_values, D["terminations"], D["dones"])
-                advantages = soft_gae(*gae_inputs, args.gamma, args.gae_lambda).reshape(-1)
-
-            # ---- actor pass over D (Algorithm 1 lines 16-21): one shuffled pass of minibatches, not draws from U(D).
-            # Departure: no gamma_t weight in the objective of line 20 (as PPO implementations generally). After each
-            # actor step, one temperature step of SAC's loss (§4.4) on a fresh sample's entropy, not in Algorithm 1
-            with timed(timings, "actor"):
-                perm = torch.randperm(args.num_steps, device=device)
-                for start in range(0, args.num_steps, args.minibatch_size):
-                    idx = perm[start : start + args.minibatch_size]
-                    mean, log_std = actor(flat["obs"][idx])
-                    newlogp = actor.log_prob(mean, log_std, flat["u"][idx])
-                    pg_loss, approx_kl, clipfrac = ppo_policy_loss(
-                        newlogp, flat["logp"][idx], advantages[idx], args.clip_coef
-                    )
-                    agent.actor_optimizer.zero_grad(set_to_none=True)
-                    pg_loss.backward()
-                    nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
-                    agent.actor_optimizer.step()
-                    with torch.no_grad():
-                        u_fresh = mean + log_std.exp() * torch.randn_like(mean)
-                        entropy = -actor.log_prob(mean, log_std, u_fresh).mean()
-                    if agent.alpha_optimizer is not None:
-                        alpha_loss = log_alpha * (entropy - target_entropy)
-                        agent.alpha_optimizer.zero_grad(set_to_none=True)
-                        alpha_loss.backward()
-                        agent.alpha_optimizer.step()
-                        with torch.no_grad():
-                            log_alpha.clamp_(min=math.log(args.alpha_min))
-
-        # ---- how well the critics fit D after the last critic pass: Q-bar(s_t, a_t) against the soft return
-        # G_t = r_t - alpha log pi_t + gamma (1 - term_t) G_{t+1}, bootstrapped from V at cuts (soft GAE at lam = 1)
-        with torch.no_grad():
-            soft_return = values + soft_gae(*gae_inputs, args.gamma, 1.0)
-
-        # ---- logging (CleanRL keys), once per update so the hot loops never call .item()
-        scalars = {
-            "losses/explained_variance": explained_variance(q_taken, soft_return),
-            "charts/critic_minibatches": len(minibatches),
-            "charts/learning_rate": args.learning_rate,
-            "charts/buffer_size": len(buffer),
-            "losses/qf_loss": qf_loss.item() / args.num_critics,
-            "losses/qf_values": q_values.mean().item(),
-            "losses/policy_loss": pg_loss.item(),
-            "losses/approx_kl": approx_kl.item(),
-            "losses/clipfrac": clipfrac.item(),
-            "losses/entropy": entropy.item(),
-            "losses/alpha": log_alpha.exp().item(),
-            "losses/advantage_mean": advantages.mean().item(),
-            "losses/advantage_std": advantages.std().item(),
-            **({"losses/alpha_loss": alpha_loss.item()} if agent.alpha_optimizer is not None else {}),
-            **{f"time/{phase}_s": seconds for phase, seconds in timings.items()},
-            "time/critic_step_ms": 1000 * timings["critic"] / (args.update_epochs * len(minibatches)),
-            "charts/SPS": int(global_step / (time.time() - start_time)),
-        }
-        for tag, value in scalars.items():
-            writer.add_scalar(tag, value, global_step)
-
-        # ---- deterministic evaluation on a separate env
-        if global_step >= next_eval or iteration == num_iterations:
-            eval_returns = evaluate(actor, eval_env, args.eval_episodes, args.seed, device)
-            writer.add_scalar("eval/episodic_return", np.mean(eval_returns), global_step)
-            writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
-            eval_history.append((global_step, float(np.mean(eval_returns))))
-            if not args.progress_bar:  # without a bar, one line per evaluation (benchmark.sh's logs)
-                print(
-                    f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
-                    f"SPS={int(global_step / (time.time() - start_time))}",
-                    flush=True,
-                )
-            while next_eval <= global_step:
-                next_eval += args.eval_every
-        bar.update(args.num_steps)
-        last_eval = np.mean(eval_returns) if eval_returns else float("nan")
-        bar.set_postfix(SPS=scalars["charts/SPS"], ret=f"{last_return:.1f}", eval=f"{last_eval:.1f}")
-
-        # ---- a checkpoint at the update boundary: every --checkpoint-every steps, and when stopped by a signal
-        if iteration < num_iterations and (stop or (every and global_step >= next_checkpoint)):
-            write_checkpoint()
-            while every and next_checkpoint <= global_step:
-                next_checkpoint += every
-        if stop and iteration < num_iterations:
-            name = signal.Signals(stop["signal"]).name
-            print(
-                f"stopped by {name} at step {global_step}: go on with --resume {run_dir}", file=sys.stderr, flush=True
-            )
-            close()
-            raise SystemExit(128 + stop["signal"])
-
-    if args.save_model:
-        model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
-        torch.save(
-            {
-                "args": asdict(args),
-                "actor": actor.state_dict(),
-                "critics": critics.state_dict(),
-                "log_alpha": log_alpha.detach(),  # -inf with --no-entropy: alpha = exp(log alpha) = 0
-                "global_step": global_step,
-                "eval_return": float(np.mean(eval_returns)),
-            },
-            model_path,
-        )
-        print(f"model saved to {model_path}")
-    close()
-    if os.path.exists(ckpt_path):  # the run is complete: nothing is left to resume (--save-model keeps the agent)
-        os.remove(ckpt_path)
-    return SimpleNamespace(
-        run_dir=run_dir,
-        actor=actor,
-        critics=critics,
-        buffer=buffer,
-        log_alpha=log_alpha,
-        eval_returns=eval_returns,
-        eval_history=eval_history,
-        global_step=global_step,
-    )
 
 
 if __name__ == "__main__":

@@ -58,7 +58,7 @@ class Args:
     progress_bar: bool = True
     """whether to show a progress bar with step, SPS and the last return; without it, one line per evaluation"""
     checkpoint_every: int = 100000
-    """write `runs/{run_name}/checkpoint.pt` every this many env steps, at an update boundary (0: only when stopped)"""
+    """write `runs/{run_name}/checkpoint.pt` every this many env steps, after an iteration (0: only when stopped)"""
     resume: Optional[str] = None
     """a checkpoint, or a run folder holding one: go on with that run where it stopped, with its own flags"""
 
@@ -180,7 +180,59 @@ def linear_init_(weight: torch.Tensor, bias: torch.Tensor, fan_in: int) -> None:
     nn.init.uniform_(bias, -bound, bound)
 
 
-class TwinQ(nn.Module):
+LOG_STD_MAX = 2
+LOG_STD_MIN = -5
+
+
+class Actor(nn.Module):
+    """CleanRL's actor: 256x256 ReLU trunk, mean and log-std heads, log-std squashed into [LOG_STD_MIN, LOG_STD_MAX]
+    by tanh; u ~ N(mean, std) reparameterised, the policy's action is x = tanh(u) and the env's bias + scale * x."""
+
+    def __init__(self, obs_dim: int, action_space: gym.spaces.Box, hidden: int):
+        super().__init__()
+        act_dim = int(np.prod(action_space.shape))
+        self.fc1 = nn.Linear(obs_dim, hidden)
+        self.fc2 = nn.Linear(hidden, hidden)
+        self.fc_mean = nn.Linear(hidden, act_dim)
+        self.fc_logstd = nn.Linear(hidden, act_dim)
+        low = torch.as_tensor(action_space.low, dtype=torch.float32)
+        high = torch.as_tensor(action_space.high, dtype=torch.float32)
+        self.register_buffer("action_scale", (high - low) / 2)
+        self.register_buffer("action_bias", (high + low) / 2)
+
+    def forward(self, obs: torch.Tensor):
+        x = self.fc2(self.fc1(obs).relu_()).relu_()
+        log_std = torch.tanh(self.fc_logstd(x))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # From SpinUp / Denis Yarats
+        return self.fc_mean(x), log_std
+
+    def sample(self, obs: torch.Tensor):
+        """u = mean + std * eps, the reparameterised pre-tanh sample, and log pi(a|s) of its env action a."""
+        return self.sample_from(*self(obs))
+
+    def sample_from(self, mean: torch.Tensor, log_std: torch.Tensor):
+        u = mean + log_std.exp() * torch.randn_like(mean)
+        return u, policy_log_prob(mean, log_std, u, self.action_scale)
+
+    def squash(self, u: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(u)
+
+    def env_action(self, x: torch.Tensor) -> torch.Tensor:
+        """The policy's action x in [-1, 1] -> the env's, bias + scale * x, inside the Box bounds."""
+        return self.action_bias + self.action_scale * x
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The env action a ~ pi(.|s) for a batch of observations, without the log-prob acting does not need."""
+        mean, log_std = self(torch.as_tensor(obs, device=self.action_scale.device))
+        return self.env_action(self.squash(mean + log_std.exp() * torch.randn_like(mean))).cpu().numpy()
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        """The evaluation action bias + scale * tanh(mean)."""
+        return self.env_action(self.squash(self(obs)[0]))
+
+
+class Critics(nn.Module):
     """Both soft Q-networks Q_1, Q_2 (256x256 ReLU, CleanRL's SoftQNetwork) as one network whose layers are
     batched matmuls over the critic index: (s, a) [B, obs], [B, act] -> [2, B]. Weight k of layer l is
     critic k's nn.Linear weight transposed, so Q_k here is exactly the separate critic with those weights."""
@@ -207,59 +259,11 @@ class TwinQ(nn.Module):
         return x.squeeze(-1)
 
 
-LOG_STD_MAX = 2
-LOG_STD_MIN = -5
-
-
-class Actor(nn.Module):
-    """CleanRL's actor: 256x256 ReLU trunk, mean and log-std heads, log-std squashed into [LOG_STD_MIN, LOG_STD_MAX]
-    by tanh; the action is a = bias + scale * tanh(u), u ~ N(mean, std) reparameterised."""
-
-    def __init__(self, obs_dim: int, action_space: gym.spaces.Box, hidden: int):
-        super().__init__()
-        act_dim = int(np.prod(action_space.shape))
-        self.fc1 = nn.Linear(obs_dim, hidden)
-        self.fc2 = nn.Linear(hidden, hidden)
-        self.fc_mean = nn.Linear(hidden, act_dim)
-        self.fc_logstd = nn.Linear(hidden, act_dim)
-        low = torch.as_tensor(action_space.low, dtype=torch.float32)
-        high = torch.as_tensor(action_space.high, dtype=torch.float32)
-        self.register_buffer("action_scale", (high - low) / 2)
-        self.register_buffer("action_bias", (high + low) / 2)
-
-    def forward(self, obs: torch.Tensor):
-        x = self.fc2(self.fc1(obs).relu_()).relu_()
-        log_std = torch.tanh(self.fc_logstd(x))
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # From SpinUp / Denis Yarats
-        return self.fc_mean(x), log_std
-
-    def sample(self, obs: torch.Tensor):
-        """a ~ pi(.|s) by the reparameterisation a = bias + scale * tanh(mean + std * eps), and log pi(a|s)."""
-        return self.sample_from(*self(obs))
-
-    def sample_from(self, mean: torch.Tensor, log_std: torch.Tensor):
-        u = mean + log_std.exp() * torch.randn_like(mean)
-        return self.env_action(u), tanh_log_prob(mean, log_std, u, self.action_scale)
-
-    def env_action(self, u: torch.Tensor) -> torch.Tensor:
-        return self.action_bias + self.action_scale * torch.tanh(u)
-
-    @torch.inference_mode()
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """The env action a ~ pi(.|s) for a batch of observations, without the log-prob acting does not need."""
-        mean, log_std = self(torch.as_tensor(obs, device=self.action_scale.device))
-        return self.env_action(mean + log_std.exp() * torch.randn_like(mean)).cpu().numpy()
-
-    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
-        """The evaluation action bias + scale * tanh(mean)."""
-        return self.env_action(self(obs)[0])
-
-
 # ---------------------------------------------------------------- the math of SAC
 LOG2 = math.log(2.0)
 
 
-def tanh_log_prob(mean, log_std, u, action_scale) -> torch.Tensor:
+def policy_log_prob(mean, log_std, u, action_scale) -> torch.Tensor:
     """log pi(a|s) of a = bias + scale * tanh(u), u ~ N(mean, std) (SAC's "enforcing action bounds", Haarnoja et
     al. 2018a, appendix C): log N(u; mean, std) - sum log(1 - tanh(u)^2) - sum log(scale). The Jacobian term uses
     the stable identity log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)); CleanRL's log(scale (1 - a^2) + 1e-6)
@@ -269,13 +273,14 @@ def tanh_log_prob(mean, log_std, u, action_scale) -> torch.Tensor:
     return logp - (2.0 * (LOG2 - u - F.softplus(-2.0 * u))).sum(-1) - torch.log(action_scale).sum()
 
 
-def soft_q_targets(qf_target, actor, next_obs, rewards, terminations, gamma: float, alpha) -> torch.Tensor:
+def soft_q_targets(target_critics, actor, next_obs, rewards, terminations, gamma: float, alpha) -> torch.Tensor:
     """Clipped double-Q soft target of J_Q: y = r + gamma (1 - terminated) (min_k Qbar_k(s', a') - alpha log pi(a'|s')),
     a' ~ pi(.|s'). s' is the true next observation, the final one where an episode ended: a truncated step
     bootstraps from it, a terminated one does not bootstrap at all."""
     with torch.no_grad():
-        next_actions, next_log_pi = actor.sample(next_obs)
-        min_q_next = qf_target(next_obs, next_actions).min(0).values - alpha * next_log_pi
+        u, next_log_pi = actor.sample(next_obs)
+        next_actions = actor.env_action(actor.squash(u))
+        min_q_next = target_critics(next_obs, next_actions).min(0).values - alpha * next_log_pi
         return rewards + (1.0 - terminations) * gamma * min_q_next
 
 
@@ -285,8 +290,81 @@ def polyak_update(online, target, tau: float) -> None:
         torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
 
 
+def update(agent: SimpleNamespace, batch, update_policy: bool, update_target: bool, args: Args) -> dict:
+    """One SAC gradient step as CleanRL orders it: critics on J_Q; if update_policy, policy_frequency steps of
+    actor (J_pi) and temperature (J(alpha)) on the same batch; then the Polyak step. Returns tensors for logging."""
+    obs, actions, rewards, next_obs, terminations = batch
+    actor, critics = agent.actor, agent.critics
+    # ---- J_Q = sum_k mean (Q_k(s, a) - y)^2
+    next_q_value = soft_q_targets(agent.target_critics, actor, next_obs, rewards, terminations, args.gamma, agent.alpha)
+    qf_a_values = critics(obs, actions)
+    qf_losses = (qf_a_values - next_q_value).pow(2).mean(1)
+    qf_loss = qf_losses.sum()
+    agent.critic_optimizer.zero_grad(set_to_none=True)
+    qf_loss.backward()
+    agent.critic_optimizer.step()
+    losses = dict(qf_a_values=qf_a_values.detach(), qf_losses=qf_losses.detach())
+
+    if update_policy:  # TD3-style delay, compensated by policy_frequency actor steps (CleanRL)
+        # the actor's loss needs dQ/da only; the critics' grads would be discarded anyway
+        critics.requires_grad_(False)
+        mean, log_std = actor(obs)
+        for k in range(args.policy_frequency):
+            # ---- J_pi = mean alpha log pi(a~|s) - min_k Q_k(s, a~), a~ reparameterised. sample_from's steps, with a~
+            # made before log pi (CleanRL's order): autograd then sums dJ_pi/du's four terms in CleanRL's order
+            u = mean + log_std.exp() * torch.randn_like(mean)
+            pi = actor.env_action(actor.squash(u))
+            log_pi = policy_log_prob(mean, log_std, u, actor.action_scale)
+            actor_loss = (agent.alpha * log_pi - critics(obs, pi).min(0).values).mean()
+            agent.actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            agent.actor_optimizer.step()
+            losses["actor_loss"] = actor_loss.detach()
+            last = k == args.policy_frequency - 1
+            if last and not agent.autotune:
+                break
+            # the updated actor's pi(.|s), shared by J(alpha) now and J_pi next: one forward pass, not two,
+            # and the noise is drawn in CleanRL's order, so the values are CleanRL's
+            with torch.set_grad_enabled(not last):
+                mean, log_std = actor(obs)
+            if agent.autotune:
+                # ---- J(alpha) = mean -alpha (log pi(a|s) + target_entropy), a from the updated actor
+                with torch.no_grad():
+                    _, log_pi = actor.sample_from(mean, log_std)
+                alpha_loss = (-agent.log_alpha.exp() * (log_pi + agent.target_entropy)).mean()
+                agent.alpha_optimizer.zero_grad(set_to_none=True)
+                alpha_loss.backward()
+                agent.alpha_optimizer.step()
+                agent.alpha = agent.log_alpha.detach().exp()
+                losses["alpha_loss"] = alpha_loss.detach()
+        critics.requires_grad_(True)
+
+    if update_target:
+        polyak_update(critics, agent.target_critics, args.tau)
+    return losses
+
+
+def loss_scalars(losses: dict, alpha: torch.Tensor) -> dict:
+    """CleanRL's loss scalars of update()'s last losses ({} before the first update): the only place its tensors
+    are read back, so the device syncs once per log, not once per step."""
+    if "qf_losses" not in losses:
+        return {}
+    q_values, q_losses = losses["qf_a_values"], losses["qf_losses"]
+    return {
+        "losses/qf1_values": q_values[0].mean().item(),
+        "losses/qf2_values": q_values[1].mean().item(),
+        "losses/qf1_loss": q_losses[0].item(),
+        "losses/qf2_loss": q_losses[1].item(),
+        "losses/qf_loss": q_losses.sum().item() / 2.0,
+        "losses/alpha": alpha.item(),
+        **{f"losses/{key}": losses[key].item() for key in ("actor_loss", "alpha_loss") if key in losses},
+    }
+
+
 class ReplayBuffer:
     """Preallocated FIFO replay memory of (s, a, r, s', terminated), a the env action, s' the true next observation."""
+
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations")
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
         self.capacity, self.size, self.pos = capacity, 0, 0
@@ -299,8 +377,6 @@ class ReplayBuffer:
 
     def __len__(self):
         return self.size
-
-    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminations")
 
     def fields(self):
         return tuple(getattr(self, name) for name in self.FIELDS)
@@ -333,90 +409,11 @@ class ReplayBuffer:
             getattr(self, name)[: self.size] = state[name]
 
 
-def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> SimpleNamespace:
-    """The actor, the twin critics and their Polyak targets, the temperature, and their optimisers (fused Adam)."""
-    act_dim, device = int(np.prod(action_space.shape)), torch.device(device)
-    actor = Actor(obs_dim, action_space, args.hidden_size).to(device)
-    qf = TwinQ(obs_dim, act_dim, args.hidden_size).to(device)
-    qf_target = TwinQ(obs_dim, act_dim, args.hidden_size).to(device)
-    qf_target.load_state_dict(qf.state_dict())
-    qf_target.requires_grad_(False)
-    fused = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    # the temperature: tuned from log alpha = 0 (alpha = 1) with the critics' learning rate, as CleanRL, or fixed
-    # by --no-autotune --alpha A, which has no log alpha
-    log_alpha = torch.zeros(1, device=device, requires_grad=True) if args.autotune else None
-    return SimpleNamespace(
-        actor=actor,
-        qf=qf,
-        qf_target=qf_target,
-        log_alpha=log_alpha,
-        autotune=args.autotune,
-        target_entropy=-args.target_entropy_scale * act_dim,
-        alpha=log_alpha.detach().exp() if args.autotune else torch.tensor(args.alpha, device=device),
-        q_optimizer=optim.Adam(qf.parameters(), lr=args.q_lr, **fused),
-        actor_optimizer=optim.Adam(actor.parameters(), lr=args.policy_lr, **fused),
-        a_optimizer=optim.Adam([log_alpha], lr=args.q_lr, **fused) if args.autotune else None,
-    )
-
-
-def update(agent: SimpleNamespace, batch, update_policy: bool, update_target: bool, args: Args) -> dict:
-    """One SAC gradient step as CleanRL orders it: critics on J_Q; if update_policy, policy_frequency steps of
-    actor (J_pi) and temperature (J(alpha)) on the same batch; then the Polyak step. Returns tensors for logging."""
-    obs, actions, rewards, next_obs, terminations = batch
-    # ---- J_Q = sum_k mean (Q_k(s, a) - y)^2
-    next_q_value = soft_q_targets(
-        agent.qf_target, agent.actor, next_obs, rewards, terminations, args.gamma, agent.alpha
-    )
-    qf_a_values = agent.qf(obs, actions)
-    qf_losses = (qf_a_values - next_q_value).pow(2).mean(1)
-    qf_loss = qf_losses.sum()
-    agent.q_optimizer.zero_grad(set_to_none=True)
-    qf_loss.backward()
-    agent.q_optimizer.step()
-    out = dict(qf_a_values=qf_a_values.detach(), qf_losses=qf_losses.detach())
-
-    if update_policy:  # TD3-style delay, compensated by policy_frequency actor steps (CleanRL)
-        agent.qf.requires_grad_(
-            False
-        )  # the actor's loss needs dQ/da only; the critics' grads would be discarded anyway
-        mean, log_std = agent.actor(obs)
-        for k in range(args.policy_frequency):
-            # ---- J_pi = mean alpha log pi(a~|s) - min_k Q_k(s, a~), a~ reparameterised
-            pi, log_pi = agent.actor.sample_from(mean, log_std)
-            actor_loss = (agent.alpha * log_pi - agent.qf(obs, pi).min(0).values).mean()
-            agent.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            agent.actor_optimizer.step()
-            out["actor_loss"] = actor_loss.detach()
-            last = k == args.policy_frequency - 1
-            if last and not agent.autotune:
-                break
-            # the updated actor's pi(.|s), shared by J(alpha) now and J_pi next: one forward pass, not two,
-            # and the noise is drawn in CleanRL's order, so the values are CleanRL's
-            with torch.set_grad_enabled(not last):
-                mean, log_std = agent.actor(obs)
-            if agent.autotune:
-                # ---- J(alpha) = mean -alpha (log pi(a|s) + target_entropy), a from the updated actor
-                with torch.no_grad():
-                    _, log_pi = agent.actor.sample_from(mean, log_std)
-                alpha_loss = (-agent.log_alpha.exp() * (log_pi + agent.target_entropy)).mean()
-                agent.a_optimizer.zero_grad(set_to_none=True)
-                alpha_loss.backward()
-                agent.a_optimizer.step()
-                agent.alpha = agent.log_alpha.detach().exp()
-                out["alpha_loss"] = alpha_loss.detach()
-        agent.qf.requires_grad_(True)
-
-    if update_target:
-        polyak_update(agent.qf, agent.qf_target, args.tau)
-    return out
-
-
 # ---------------------------------------------------------------- acting, collecting, evaluating
 def env_step(envs, buffer: ReplayBuffer, obs: np.ndarray, actions: np.ndarray):
     """One vector step; stores one real transition per env and returns the observation to act from next and
-    (return, length) of every episode that ended. SAME_STEP autoreset: where an episode ended, the returned
-    observation is already the reset one and s' stored is the true final observation from infos["final_obs"]."""
+    (return, length, env steps into the step) of every episode that ended. SAME_STEP autoreset: where an episode
+    ended, the returned observation is already the reset one and s' stored is the true final one, infos["final_obs"]."""
     next_obs, rewards, terminations, truncations, infos = envs.step(actions)
     real_next_obs = next_obs.copy()
     episodes = []
@@ -424,7 +421,7 @@ def env_step(envs, buffer: ReplayBuffer, obs: np.ndarray, actions: np.ndarray):
         for i in np.flatnonzero(infos["_final_obs"]):
             real_next_obs[i] = infos["final_obs"][i]
             episode = infos["final_info"]["episode"]
-            episodes.append((float(episode["r"][i]), int(episode["l"][i])))
+            episodes.append((float(episode["r"][i]), int(episode["l"][i]), envs.num_envs))
     buffer.add(obs, actions, rewards, real_next_obs, terminations)
     return next_obs, episodes
 
@@ -455,6 +452,32 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
     return gym.wrappers.RecordVideo(env, f"videos/{run_name}", episode_trigger=lambda k: k % args.eval_episodes == 0)
 
 
+def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> SimpleNamespace:
+    """The actor, the twin critics and their Polyak targets, the temperature, and their optimisers (fused Adam)."""
+    act_dim, device = int(np.prod(action_space.shape)), torch.device(device)
+    actor = Actor(obs_dim, action_space, args.hidden_size).to(device)
+    critics = Critics(obs_dim, act_dim, args.hidden_size).to(device)
+    target_critics = Critics(obs_dim, act_dim, args.hidden_size).to(device)
+    target_critics.load_state_dict(critics.state_dict())
+    target_critics.requires_grad_(False)
+    fused = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    # the temperature: tuned from log alpha = 0 (alpha = 1) with the critics' learning rate, as CleanRL, or fixed
+    # by --no-autotune --alpha A, which has no log alpha
+    log_alpha = torch.zeros(1, device=device, requires_grad=True) if args.autotune else None
+    return SimpleNamespace(
+        actor=actor,
+        critics=critics,
+        target_critics=target_critics,
+        log_alpha=log_alpha,
+        autotune=args.autotune,
+        target_entropy=-args.target_entropy_scale * act_dim,
+        alpha=log_alpha.detach().exp() if args.autotune else torch.tensor(args.alpha, device=device),
+        critic_optimizer=optim.Adam(critics.parameters(), lr=args.q_lr, **fused),
+        actor_optimizer=optim.Adam(actor.parameters(), lr=args.policy_lr, **fused),
+        alpha_optimizer=optim.Adam([log_alpha], lr=args.q_lr, **fused) if args.autotune else None,
+    )
+
+
 def load_checkpoint(path: str, device):
     """Rebuilds the agent from a --save-model file; returns it with the training args."""
     ckpt = load_torch_file(path, "--eval-checkpoint", device)
@@ -465,7 +488,7 @@ def load_checkpoint(path: str, device):
     env = make_env(saved.env_id)
     agent = build(saved, env.observation_space.shape[0], env.action_space, device)
     env.close()
-    for name in ("actor", "qf", "qf_target"):
+    for name in ("actor", "critics", "target_critics"):
         getattr(agent, name).load_state_dict(ckpt[name])
     if saved.autotune:  # a fixed --alpha is rebuilt from the saved args
         with torch.no_grad():
@@ -474,26 +497,280 @@ def load_checkpoint(path: str, device):
     return agent, saved
 
 
-# ---------------------------------------------------------------- checkpoints: a stopped run goes on exactly
+# ---------------------------------------------------------------- training
+def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
+    """SAC as CleanRL runs it, for --total-timesteps env steps, from scratch or from resume = (checkpoint, its path)
+    on; a signal in stop (stop_signals()) ends the run after its current step, with a checkpoint."""
+    run = Run(args, resume, stop)  # the run's name and folder, its counters, writer and checkpoints; seeds every RNG
+    envs, eval_env = make_vector_env(args.env_id, args.num_envs), make_eval_env(args, run.name)
+    envs.action_space.seed(args.seed)  # the warm-up's uniformly random actions
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    agent = build(args, obs_dim, envs.single_action_space, device)
+    actor = agent.actor
+    buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    # update()'s last losses, tensors read at log time (the actor's and the temperature's stay between their delayed
+    # updates), and the env step and run.elapsed() of the first update, for charts/SPS_after_warmup
+    losses, warmup = {}, {}
+    next_obs, _ = envs.reset(seed=args.seed)
+    next_obs = run.start(envs, eval_env, next_obs, dict(agent=agent, buffer=buffer, losses=losses, warmup=warmup))
+    num_iterations = -(-args.total_timesteps // args.num_envs)  # ceil: the last vector step may pass the budget
+
+    for iteration in run.iterations(num_iterations, args.num_envs):
+        # ---- one vector step into the replay buffer: uniformly random actions during the warm-up, then a ~ pi(.|s).
+        # Until run.count below, run.global_step is CleanRL's global_step: the env steps before this one
+        with run.timed("rollout"):
+            if run.global_step < args.learning_starts:
+                actions = envs.action_space.sample()
+            else:
+                actions = actor.act(next_obs)
+            next_obs, episodes = env_step(envs, buffer, next_obs, actions)
+
+        # ---- once past the warm-up, one gradient step per vector step on a uniform batch (Haarnoja et al. 2018b,
+        # Algorithm 1): the critics every step, the actor and the temperature every --policy-frequency steps (delayed,
+        # as CleanRL), the targets every --target-network-frequency steps
+        if run.global_step > args.learning_starts:
+            if not warmup:
+                warmup |= {"step": run.global_step, "elapsed": run.elapsed()}
+            update_policy = iteration % args.policy_frequency == 0
+            update_target = iteration % args.target_network_frequency == 0
+            with run.timed("update"):
+                losses |= update(agent, buffer.sample(args.batch_size), update_policy, update_target, args)
+        # every event of this step is logged at the env steps taken so far, this one's included
+        run.count(args.num_envs, episodes)
+
+        # ---- log CleanRL's keys every --log-every steps; charts/SPS, and after the warm-up, also at the last step
+        if iteration % args.log_every == 0 or run.last:
+            steps = iteration * args.num_envs - warmup["step"] if warmup else 0  # env steps from the first update on
+            sps = {"charts/SPS_after_warmup": int(steps / (run.elapsed() - warmup["elapsed"]))} if steps > 0 else {}
+            run.log({**(loss_scalars(losses, agent.alpha) if iteration % args.log_every == 0 else {}), **sps})
+        run.evaluate(lambda: evaluate(actor, eval_env, args.eval_episodes, args.seed, device))
+        run.end_iteration(next_obs)
+
+    model = {name: getattr(agent, name).state_dict() for name in ("actor", "critics", "target_critics")}
+    if args.autotune:  # a fixed --alpha is in the args
+        model["log_alpha"] = agent.log_alpha.detach()
+    return run.finish(model)
+
+
+def main(argv=None):
+    args, resume = tyro.cli(Args, args=argv), None
+    if args.resume:
+        args, *resume = load_resume(args.resume, argv)
+    check_args(args)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if args.eval_checkpoint:
+        agent, saved = load_checkpoint(args.eval_checkpoint, device)
+        returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed, device)
+        print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
+        return SimpleNamespace(eval_returns=returns)
+    with stop_signals() as stop:
+        return train(args, device, resume, stop)
+
+
+# ============ run plumbing, the same text in every script: nothing below this line touches the algorithm ============
 CHECKPOINT = "checkpoint.pt"
 SCRIPT = os.path.basename(__file__)  # a checkpoint names the script that wrote it
 # flags a resumed run may change: none of them touches the mathematics or the run's outputs
 RESUME_MAY_CHANGE = ("resume", "progress_bar", "checkpoint_every", "track", "wandb_project_name", "wandb_entity")
 # what a MuJoCo env reads of the previous step before it steps (Ant's and Humanoid's xpos and xipos, for their
 # velocities): after mj_setState and mj_forward these would hold the restored step's kinematics, not the last one's
-MUJOCO_DERIVED = (
-    "xpos",
-    "xquat",
-    "xmat",
-    "xipos",
-    "ximat",
-    "subtree_com",
-    "cinert",
-    "cvel",
-    "cacc",
-    "cfrc_int",
-    "cfrc_ext",
-)
+MUJOCO_DERIVED = tuple("xpos xquat xmat xipos ximat subtree_com cinert cvel cacc cfrc_int cfrc_ext".split())
+# what a checkpoint keeps of a Run, by attribute name
+RUN_COUNTERS = ("global_step", "next_eval", "eval_returns", "eval_history", "last_return", "wandb_id")
+
+
+class Run:
+    """One training run's bookkeeping, apart from its algorithm: the run's name and folder, the env-step counter, the
+    evaluation and checkpoint schedules, the writer, wandb, the progress bar, the phase timings and the stop signal.
+    train() hands start() the objects a checkpoint must hold and calls end_iteration() after each of its iterations
+    (an update of PPO+, PPO or TRPO; one env step and its gradient step in SAC)."""
+
+    def __init__(self, args, resume=None, stop=None):
+        """A new run's name and folder, or the resumed one's (resume = (checkpoint, its path)); seeds every RNG.
+        stop is stop_signals()' dict: once a signal sets stop["signal"], the run checkpoints and exits."""
+        self.args, self.stop, self.timings = args, {} if stop is None else stop, {}
+        self.ckpt, self.ckpt_path = resume or (None, None)
+        if self.ckpt:
+            self.name, self.dir = self.ckpt["run_name"], os.path.dirname(self.ckpt_path)
+        else:
+            self.name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+            self.dir = f"runs/{self.name}"
+            self.ckpt_path = f"{self.dir}/{CHECKPOINT}"
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        torch.backends.cudnn.deterministic = args.torch_deterministic
+        self.global_step, self.next_eval, self.eval_returns, self.eval_history = 0, args.eval_every, [], []
+        self.last_return, self.wandb_id, self.last = float("nan"), None, False
+
+    def start(self, envs, eval_env, next_obs: np.ndarray, state: dict) -> np.ndarray:
+        """Takes the envs, the observation to act from and `state`, the algorithm's stateful objects by name (build()'s
+        agent, buffers, dicts of its own counters). On resume restores each of them, the envs, the counters and the RNGs
+        from the checkpoint; envs_restored is False where the envs were reset instead (not MuJoCo). Opens wandb and the
+        writer. Returns the observation to act from."""
+        self.envs, self.eval_env, self.state, self.envs_restored, elapsed = envs, eval_env, state, True, 0.0
+        if self.ckpt:  # the RNGs last, after build() drew from them
+            missing = [name for name in state if name not in self.ckpt]
+            if missing:
+                older = f"it holds no {', '.join(missing)}: a checkpoint of an older {SCRIPT}"
+                raise SystemExit(f"error: cannot resume from {self.ckpt_path!r}: {older}")
+            for name, obj in state.items():
+                set_state(obj, self.ckpt[name])
+            next_obs = set_vector_env_state(envs, self.ckpt["envs"])
+            self.envs_restored = all("mujoco" in env for env in self.ckpt["envs"]["envs"])
+            for k in RUN_COUNTERS:
+                setattr(self, k, self.ckpt[k])
+            elapsed = self.ckpt["elapsed"]
+            set_rng_states(self.ckpt["rng"])
+            print(f"resuming {self.dir} at step {self.global_step}", flush=True)
+        args = self.args
+        if args.track:
+            import wandb
+
+            self.wandb_id = wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=vars(args),
+                name=self.name,
+                save_code=True,
+                id=self.wandb_id,  # None: wandb makes a fresh run's id, and the checkpoint keeps it
+                resume="allow",
+            ).id
+        # on resume, the events the stopped run logged after its checkpoint are dropped: no step appears twice
+        self.writer = resumable_writer(self.dir, self.global_step if self.ckpt else None)
+        if not self.ckpt:
+            table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+            self.writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+        every = args.checkpoint_every
+        self.next_checkpoint = (self.global_step // every + 1) * every if every else None
+        self.start_time = time.time() - elapsed
+        return next_obs
+
+    def iterations(self, num_iterations: int, steps_per_iteration: int):
+        """The iterations left to run, counted from 0, each of steps_per_iteration env steps; `last` marks the final."""
+        total = num_iterations * steps_per_iteration
+        self.bar = tqdm(total=total, initial=self.global_step, disable=not self.args.progress_bar, unit="step")
+        for iteration in range(self.global_step // steps_per_iteration, num_iterations):
+            self.last = iteration == num_iterations - 1
+            yield iteration
+
+    @contextmanager
+    def timed(self, phase: str):
+        """Adds the wall time of the block to the phase's seconds since the last log (logged as time/{phase}_s)."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[phase] = self.timings.get(phase, 0.0) + time.perf_counter() - start
+
+    def elapsed(self) -> float:
+        """The run's wall time in seconds, its stopped segments' included."""
+        return time.time() - self.start_time
+
+    def sps(self) -> int:
+        return int(self.global_step / self.elapsed())
+
+    def count(self, env_steps: int, episodes) -> None:
+        """Logs each episode that ended, as (return, length, env steps into these env_steps), at the env step it ended
+        on, then counts the env steps."""
+        for ep_return, ep_length, steps_in in episodes:
+            self.writer.add_scalar("charts/episodic_return", ep_return, self.global_step + steps_in)
+            self.writer.add_scalar("charts/episodic_length", ep_length, self.global_step + steps_in)
+            self.last_return = ep_return
+        self.global_step += env_steps
+
+    def log(self, scalars: dict) -> None:
+        """Writes scalars, the phase timings since the last log and charts/SPS at the current env step."""
+        timings = {f"time/{phase}_s": seconds for phase, seconds in self.timings.items()}
+        for tag, value in {**scalars, **timings, "charts/SPS": self.sps()}.items():
+            self.writer.add_scalar(tag, value, self.global_step)
+        self.timings = {}
+        self.show()
+
+    def evaluate(self, policy_returns) -> None:
+        """Every --eval-every env steps and at the end: logs the mean and std of policy_returns(), the returns of the
+        deterministic evaluation episodes; without a progress bar, prints one line (benchmark.sh's logs)."""
+        if self.global_step < self.next_eval and not self.last:
+            return
+        self.eval_returns = policy_returns()
+        self.writer.add_scalar("eval/episodic_return", np.mean(self.eval_returns), self.global_step)
+        self.writer.add_scalar("eval/episodic_return_std", np.std(self.eval_returns), self.global_step)
+        self.eval_history.append((self.global_step, float(np.mean(self.eval_returns))))
+        if not self.args.progress_bar:
+            mean = np.mean(self.eval_returns)
+            print(f"global_step={self.global_step} eval/episodic_return={mean:.2f} SPS={self.sps()}", flush=True)
+        while self.next_eval <= self.global_step:
+            self.next_eval += self.args.eval_every
+        self.show()
+
+    def show(self) -> None:
+        """The progress bar: env steps, SPS, the last training episode's return and the last evaluation's."""
+        self.bar.update(self.global_step - self.bar.n)
+        last_eval = np.mean(self.eval_returns) if self.eval_returns else float("nan")
+        self.bar.set_postfix(SPS=self.sps(), ret=f"{self.last_return:.1f}", eval=f"{last_eval:.1f}")
+
+    def end_iteration(self, next_obs: np.ndarray) -> None:
+        """A checkpoint every --checkpoint-every env steps and when a signal asks to stop; then, if one did, the exit
+        (130 or 143). The last iteration does neither: the run ends, and finish() follows."""
+        if self.last:
+            return
+        every = self.args.checkpoint_every
+        if self.stop or (every and self.global_step >= self.next_checkpoint):
+            self.write_checkpoint(next_obs)
+            while every and self.next_checkpoint <= self.global_step:
+                self.next_checkpoint += every
+        if self.stop:
+            name = signal.Signals(self.stop["signal"]).name
+            print(f"stopped by {name} at step {self.global_step}: go on with --resume {self.dir}", file=sys.stderr)
+            self.close()
+            raise SystemExit(128 + self.stop["signal"])
+
+    def write_checkpoint(self, next_obs: np.ndarray) -> None:
+        start = time.perf_counter()
+        self.writer.flush()  # the events up to this step are on disk before the checkpoint that purges the later ones
+        save_atomic(
+            {
+                "script": SCRIPT,
+                "args": asdict(self.args),
+                "run_name": self.name,
+                **{k: getattr(self, k) for k in RUN_COUNTERS},
+                "elapsed": self.elapsed(),
+                **{name: state_of(obj) for name, obj in self.state.items()},
+                "envs": vector_env_state(self.envs, next_obs),
+                "rng": rng_states(),
+            },
+            self.ckpt_path,
+        )
+        size, seconds = os.path.getsize(self.ckpt_path) / 1e6, time.perf_counter() - start
+        tqdm.write(f"checkpoint at step {self.global_step}: {self.ckpt_path}, {size:.1f} MB in {seconds:.2f} s")
+
+    def finish(self, model: dict) -> SimpleNamespace:
+        """With --save-model, saves model (state dicts) with the args, the env steps and the last evaluation's mean
+        return to runs/{run_name}/{exp_name}.cleanrl_model. Closes everything, removes the completed run's checkpoint
+        (nothing is left to resume) and returns the run's outcome and the algorithm's objects, by start()'s names."""
+        if self.args.save_model:
+            path = f"{self.dir}/{self.args.exp_name}.cleanrl_model"
+            saved = {"global_step": self.global_step, "eval_return": float(np.mean(self.eval_returns))}
+            torch.save({"args": asdict(self.args), **model, **saved}, path)
+            print(f"model saved to {path}")
+        self.close()
+        if os.path.exists(self.ckpt_path):
+            os.remove(self.ckpt_path)
+        outcome = dict(eval_returns=self.eval_returns, eval_history=self.eval_history, global_step=self.global_step)
+        return SimpleNamespace(run_dir=self.dir, args=self.args, **outcome, **self.state)
+
+    def close(self) -> None:
+        self.bar.close()
+        self.envs.close()
+        self.eval_env.close()
+        self.writer.close()
+        if self.args.track:
+            import wandb
+
+            wandb.finish()
 
 
 def load_torch_file(path: str, what: str, device="cpu") -> dict:
@@ -524,6 +801,33 @@ def save_atomic(obj: dict, path: str) -> None:
         os.fsync(dir_fd)  # the rename itself survives a crash of the machine
     finally:
         os.close(dir_fd)
+
+
+def state_of(obj):
+    """A stateful object as plain data: build()'s namespace entry by entry, keeping what has a state (networks,
+    optimisers, normalisers, tensors; the rest build() makes again from the args); a dict of the algorithm's own
+    counters as it is; anything else by its state_dict()."""
+    if isinstance(obj, SimpleNamespace):
+        return {k: state_of(v) for k, v in vars(obj).items() if hasattr(v, "state_dict") or torch.is_tensor(v)}
+    if isinstance(obj, dict):
+        return {k: v.detach().clone() if torch.is_tensor(v) else v for k, v in obj.items()}
+    return obj.state_dict() if hasattr(obj, "state_dict") else obj.detach().clone()
+
+
+def set_state(obj, state) -> None:
+    """Restores state_of(obj) into obj, in place."""
+    if isinstance(obj, SimpleNamespace):
+        for k, v in vars(obj).items():
+            if hasattr(v, "state_dict") or torch.is_tensor(v):
+                set_state(v, state[k])
+    elif isinstance(obj, dict):
+        obj.clear()
+        obj.update(state)
+    elif hasattr(obj, "load_state_dict"):
+        obj.load_state_dict(state)
+    else:
+        with torch.no_grad():
+            obj.copy_(state)
 
 
 def numpy_rng_state(rng) -> dict:
@@ -647,25 +951,6 @@ def set_vector_env_state(envs: gym.vector.SyncVectorEnv, state: dict) -> np.ndar
     return obs
 
 
-def agent_state(agent: SimpleNamespace) -> dict:
-    """The state of every network, optimiser, normaliser and tensor of build()'s agent; the rest (None, numbers
-    and lists of parameters) is rebuilt by build() from the args."""
-    return {
-        k: v.state_dict() if hasattr(v, "state_dict") else v.detach().clone()
-        for k, v in vars(agent).items()
-        if hasattr(v, "state_dict") or torch.is_tensor(v)
-    }
-
-
-def set_agent_state(agent: SimpleNamespace, state: dict) -> None:
-    for k, v in vars(agent).items():
-        if hasattr(v, "load_state_dict"):
-            v.load_state_dict(state[k])
-        elif torch.is_tensor(v):
-            with torch.no_grad():
-                v.copy_(state[k])
-
-
 def load_resume(path: str, argv) -> tuple:
     """--resume PATH (a checkpoint, or a run folder holding one) -> (the run's stored args, with only the flags of
     RESUME_MAY_CHANGE taken from the command line; the checkpoint; its path). Any other flag given on the command
@@ -706,7 +991,7 @@ def resumable_writer(run_dir: str, checkpoint_step: Optional[int]) -> SummaryWri
 
 @contextmanager
 def stop_signals():
-    """SIGTERM and SIGINT set stop["signal"]; the loop checkpoints and exits at its next update boundary."""
+    """SIGTERM and SIGINT set stop["signal"]; the run checkpoints and exits at the end of its current iteration."""
     stop = {}
     previous = {
         s: signal.signal(s, lambda signum, frame: stop.setdefault("signal", signum))
@@ -717,255 +1002,6 @@ def stop_signals():
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-
-
-# ---------------------------------------------------------------- training
-@contextmanager
-def timed(timings: dict, key: str):
-    """Adds the wall time of the block to timings[key] (logged as time/{key}_s)."""
-    start = time.perf_counter()
-    try:
-        yield
-    finally:
-        timings[key] = timings.get(key, 0.0) + time.perf_counter() - start
-
-
-def main(argv=None):
-    args, resume = tyro.cli(Args, args=argv), None
-    if args.resume:
-        args, *resume = load_resume(args.resume, argv)
-    check_args(args)
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    if args.eval_checkpoint:
-        agent, saved = load_checkpoint(args.eval_checkpoint, device)
-        returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed, device)
-        print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
-        return SimpleNamespace(eval_returns=returns)
-    with stop_signals() as stop:
-        return train(args, device, resume, stop)
-
-
-def train(args: Args, device, resume=None, stop=None):
-    """Trains from scratch, or from resume = (checkpoint, its path) on; stop["signal"] (stop_signals()) ends the
-    run at the next update boundary with a checkpoint."""
-    ckpt, ckpt_path = resume or (None, None)
-    stop = {} if stop is None else stop
-    if ckpt:
-        run_name, run_dir = ckpt["run_name"], os.path.dirname(ckpt_path)
-    else:
-        run_name = f"{args.env_id.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run_dir = f"runs/{run_name}"
-        ckpt_path = f"{run_dir}/{CHECKPOINT}"
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-
-    envs = make_vector_env(args.env_id, args.num_envs)
-    envs.action_space.seed(args.seed)
-    eval_env = make_eval_env(args, run_name)
-    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    agent = build(args, obs_dim, envs.single_action_space, device)
-    actor = agent.actor
-    buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
-    global_step, next_eval, eval_returns, eval_history = 0, args.eval_every, [], []
-    last_return, elapsed, wandb_id = float("nan"), 0.0, None
-    # the last losses (tensors, read at log time between the delayed actor updates) and when the updates began
-    out, learn_start_at = {}, None
-    obs, _ = envs.reset(seed=args.seed)
-    if ckpt:  # everything the run had at its checkpoint; the RNGs last, after build() drew from them
-        set_agent_state(agent, ckpt["agent"])  # the temperature too: log alpha and alpha, tuned or fixed
-        buffer.load_state_dict(ckpt["buffer"])
-        obs = set_vector_env_state(envs, ckpt["envs"])
-        global_step, next_eval, eval_returns, eval_history = (
-            ckpt[k] for k in ("global_step", "next_eval", "eval_returns", "eval_history")
-        )
-        last_return, elapsed, wandb_id = ckpt["last_return"], ckpt["elapsed"], ckpt["wandb_id"]
-        out, learn_start_at = {k: v.to(device) for k, v in ckpt["out"].items()}, ckpt["learn_start"]
-        set_rng_states(ckpt["rng"])
-        print(f"resuming {run_dir} at step {global_step}", flush=True)
-
-    if args.track:
-        import wandb
-
-        # a fresh run's id is made by wandb (wandb.util.generate_id is gone from wandb 0.31); the checkpoint keeps it
-        wandb_id = wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-            id=wandb_id,
-            resume="allow",
-        ).id
-    # on resume, the events the stopped run logged after its checkpoint are dropped: no step appears twice
-    writer = resumable_writer(run_dir, global_step if ckpt else None)
-    if not ckpt:
-        writer.add_text(
-            "hyperparameters", "|param|value|\n|-|-|\n%s" % "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-        )
-
-    def write_checkpoint():
-        start = time.perf_counter()
-        writer.flush()  # the events up to this step are on disk before the checkpoint that purges the later ones
-        save_atomic(
-            {
-                "script": SCRIPT,
-                "args": asdict(args),
-                "run_name": run_name,
-                "wandb_id": wandb_id,
-                "global_step": global_step,
-                "next_eval": next_eval,
-                "eval_returns": eval_returns,
-                "eval_history": eval_history,
-                "last_return": last_return,
-                "elapsed": time.time() - start_time,
-                "out": {k: v.detach().clone() for k, v in out.items()},
-                "learn_start": None if learn_start is None else (learn_start[0] - start_time, learn_start[1]),
-                "agent": agent_state(agent),
-                "buffer": buffer.state_dict(),
-                "envs": vector_env_state(envs, obs),
-                "rng": rng_states(),
-            },
-            ckpt_path,
-        )
-        size = os.path.getsize(ckpt_path) / 1e6
-        tqdm.write(
-            f"checkpoint at step {global_step}: {ckpt_path}, {size:.1f} MB in {time.perf_counter() - start:.2f} s"
-        )
-
-    def close():
-        bar.close()
-        envs.close()
-        eval_env.close()
-        writer.close()
-        if args.track:
-            wandb.finish()
-
-    num_iterations = -(-args.total_timesteps // args.num_envs)
-    total_steps = num_iterations * args.num_envs
-    every = args.checkpoint_every
-    next_checkpoint = (global_step // every + 1) * every if every else None
-    start_time = time.time() - elapsed
-    # (time, step) of the first update: SPS after the random warm-up (its time is kept relative to start_time)
-    learn_start = None if learn_start_at is None else (start_time + learn_start_at[0], learn_start_at[1])
-    bar = tqdm(total=total_steps, initial=global_step, disable=not args.progress_bar, unit="step")
-    timings = {}
-
-    for iteration in range(global_step // args.num_envs, num_iterations):
-        step = global_step  # env steps before this one (CleanRL's global_step): the warm-up and the updates count it
-        with timed(timings, "env"):
-            if step < args.learning_starts:
-                actions = envs.action_space.sample()
-            else:
-                actions = actor.act(obs)
-            obs, episodes = env_step(envs, buffer, obs, actions)
-        # every event of this iteration is logged at the env steps taken so far, this one's included (as PPO+):
-        # all of them are <= the step of a checkpoint at its end, all of the next iteration's beyond it
-        global_step += args.num_envs
-        for ep_return, ep_length in episodes:
-            writer.add_scalar("charts/episodic_return", ep_return, global_step)
-            writer.add_scalar("charts/episodic_length", ep_length, global_step)
-            last_return = ep_return
-
-        if step > args.learning_starts:
-            if learn_start is None:
-                learn_start = (time.time(), step)
-            # the actor's and the temperature's last losses stay in `out` between their delayed updates
-            with timed(timings, "update"):
-                out |= update(
-                    agent,
-                    buffer.sample(args.batch_size),
-                    iteration % args.policy_frequency == 0,
-                    iteration % args.target_network_frequency == 0,
-                    args,
-                )
-
-        # ---- logging (CleanRL keys) every --log-every steps, the only place the update's tensors are read back;
-        # SPS also at the last step. time/*: the seconds spent since the last log
-        if iteration % args.log_every == 0 or global_step >= total_steps:
-            scalars = {
-                **{f"time/{phase}_s": seconds for phase, seconds in timings.items()},
-                "charts/SPS": int(global_step / (time.time() - start_time)),
-            }
-            if learn_start is not None and step > learn_start[1]:
-                scalars["charts/SPS_after_warmup"] = int((step - learn_start[1]) / (time.time() - learn_start[0]))
-            if iteration % args.log_every == 0 and "qf_losses" in out:
-                q_values, q_losses = out["qf_a_values"], out["qf_losses"]
-                scalars |= {
-                    "losses/qf1_values": q_values[0].mean().item(),
-                    "losses/qf2_values": q_values[1].mean().item(),
-                    "losses/qf1_loss": q_losses[0].item(),
-                    "losses/qf2_loss": q_losses[1].item(),
-                    "losses/qf_loss": q_losses.sum().item() / 2.0,
-                    "losses/alpha": agent.alpha.item(),
-                    **{f"losses/{key}": out[key].item() for key in ("actor_loss", "alpha_loss") if key in out},
-                }
-            for tag, value in scalars.items():
-                writer.add_scalar(tag, value, global_step)
-            timings = {}
-            bar.update(global_step - bar.n)
-            last_eval = np.mean(eval_returns) if eval_returns else float("nan")
-            bar.set_postfix(SPS=scalars["charts/SPS"], ret=f"{last_return:.1f}", eval=f"{last_eval:.1f}")
-
-        # ---- deterministic evaluation on a separate env (the PPO+ protocol)
-        if global_step >= next_eval or iteration == num_iterations - 1:
-            eval_returns = evaluate(actor, eval_env, args.eval_episodes, args.seed, device)
-            writer.add_scalar("eval/episodic_return", np.mean(eval_returns), global_step)
-            writer.add_scalar("eval/episodic_return_std", np.std(eval_returns), global_step)
-            eval_history.append((global_step, float(np.mean(eval_returns))))
-            if not args.progress_bar:  # without a bar, one line per evaluation (benchmark.sh's logs)
-                print(
-                    f"global_step={global_step} eval/episodic_return={np.mean(eval_returns):.2f} "
-                    f"SPS={int(global_step / (time.time() - start_time))}",
-                    flush=True,
-                )
-            while next_eval <= global_step:
-                next_eval += args.eval_every
-
-        # ---- a checkpoint at the update boundary: every --checkpoint-every steps, and when stopped by a signal
-        last = iteration == num_iterations - 1
-        if not last and (stop or (every and global_step >= next_checkpoint)):
-            write_checkpoint()
-            while every and next_checkpoint <= global_step:
-                next_checkpoint += every
-        if stop and not last:
-            name = signal.Signals(stop["signal"]).name
-            print(
-                f"stopped by {name} at step {global_step}: go on with --resume {run_dir}", file=sys.stderr, flush=True
-            )
-            close()
-            raise SystemExit(128 + stop["signal"])
-
-    if args.save_model:
-        model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
-        torch.save(
-            {
-                "args": asdict(args),
-                "actor": actor.state_dict(),
-                "qf": agent.qf.state_dict(),
-                "qf_target": agent.qf_target.state_dict(),
-                **({"log_alpha": agent.log_alpha.detach()} if args.autotune else {}),  # fixed: alpha is in args
-                "global_step": total_steps,
-                "eval_return": float(np.mean(eval_returns)),
-            },
-            model_path,
-        )
-        print(f"model saved to {model_path}")
-    close()
-    if os.path.exists(ckpt_path):  # the run is complete: nothing is left to resume (--save-model keeps the agent)
-        os.remove(ckpt_path)
-    return SimpleNamespace(
-        run_dir=run_dir,
-        agent=agent,
-        actor=actor,
-        buffer=buffer,
-        eval_returns=eval_returns,
-        eval_history=eval_history,
-    )
 
 
 if __name__ == "__main__":

@@ -73,7 +73,7 @@ def plain_get_action(actor: PlainActor, obs: torch.Tensor):
     normal = torch.distributions.Normal(mean, log_std.exp())
     u = normal.rsample()
     log_prob = normal.log_prob(u) - 2.0 * (sac.LOG2 - u - F.softplus(-2.0 * u)) - torch.log(actor.action_scale)
-    return actor.env_action(u), log_prob.sum(1)
+    return actor.env_action(actor.squash(u)), log_prob.sum(1)
 
 
 def plain_learner(obs_dim: int, action_space, args: sac.Args) -> SimpleNamespace:
@@ -144,7 +144,7 @@ def copy_plain_into(P: SimpleNamespace, learner: SimpleNamespace) -> None:
         learner.actor.load_state_dict(P.actor.state_dict())
         learner.log_alpha.copy_(P.log_alpha)
         learner.alpha = learner.log_alpha.detach().exp()
-        for twin, pair in ((learner.qf, (P.qf1, P.qf2)), (learner.qf_target, (P.qf1_target, P.qf2_target))):
+        for twin, pair in ((learner.critics, (P.qf1, P.qf2)), (learner.target_critics, (P.qf1_target, P.qf2_target))):
             linears = [[m for m in net if isinstance(m, nn.Linear)] for net in pair]
             for layer, (weight, bias) in enumerate(zip(twin.weights, twin.biases)):
                 for k in range(2):

@@ -272,3 +272,22 @@ def count_real_env_steps(steps, obs, actions, rewards, next_obs, terminations, d
         terminated_steps += terminated
     assert truncations >= 20 and terminated_steps >= 20, (truncations, terminated_steps)
     return truncations, terminated_steps
+
+
+def assert_out_of_bounds_scalars_are_the_rollouts(module, monkeypatch, start):
+    """Fig. 2b's figures of a run started by start(), on a Box of [-1, 1]: each update's logged
+    charts/out_of_bounds_{fraction, error} are those of its rollout's unclipped samples D["u"], computed here by hand
+    (the share of components with |u| > 1, the mean of max(|u| - 1, 0) over all of them)."""
+    rollouts, collect = [], module.collect_rollout
+
+    def spy(*args, **kwargs):
+        D, next_obs, episodes = collect(*args, **kwargs)
+        rollouts.append(D["u"].numpy().copy())
+        return D, next_obs, episodes
+
+    monkeypatch.setattr(module, "collect_rollout", spy)
+    scalars = read_scalars(start().run_dir)
+    excess = [np.maximum(np.abs(u) - 1.0, 0.0) for u in rollouts]
+    assert [v for _, v in scalars["charts/out_of_bounds_fraction"]] == pytest.approx([(e > 0).mean() for e in excess])
+    assert [v for _, v in scalars["charts/out_of_bounds_error"]] == pytest.approx([e.mean() for e in excess])
+    assert 0.1 < scalars["charts/out_of_bounds_fraction"][0][1] < 0.6  # N(~0, 1) samples: about 32 % leave [-1, 1]

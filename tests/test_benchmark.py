@@ -82,6 +82,12 @@ MUJOCO = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5", "Humanoid-v5"]
             line("ppo_plus_continuous.py", "ppo_plus-buffer5000", "Hopper-v5", 1, 1000000, "--buffer-size", "5000"),
         ),
         (
+            "bounds",
+            1 * 5 * 5,
+            {"ppo"},
+            line("ppo_continuous.py", "ppo", "Humanoid-v5", 5, 5000000),
+        ),
+        (
             "ppo-sensitivity",
             5 * 5 * 5,
             {"ppo", "ppo-no-reward-norm", "ppo-no-obs-norm", "ppo-lambda0.0", "ppo-lambda0.7"},
@@ -135,7 +141,7 @@ def parse_with_the_script(cmd_line):
     return module.parse_args(argv) if hasattr(module, "parse_args") else tyro.cli(module.Args, args=argv)
 
 
-@pytest.mark.parametrize("preset", ["mujoco", "ablations", "lambda", "buffer", "ppo-sensitivity"])
+@pytest.mark.parametrize("preset", ["mujoco", "ablations", "lambda", "buffer", "ppo-sensitivity", "bounds"])
 def test_each_preset_configuration_changes_only_what_it_names(tmp_path, preset):
     seen = {}
     for ln in commands("--preset", preset, "--envs", "Hopper-v5", "--seeds", "3", "--out", str(tmp_path)):
@@ -146,7 +152,9 @@ def test_each_preset_configuration_changes_only_what_it_names(tmp_path, preset):
         assert changed == PRESET_EFFECTS[exp], exp
         assert (args["exp_name"], args["env_id"], args["seed"], args["progress_bar"]) == (exp, "Hopper-v5", 3, False)
         seen[exp] = True
-    assert len(seen) == {"mujoco": 5, "ablations": 8, "lambda": 8, "buffer": 5, "ppo-sensitivity": 5}[preset]
+    assert (
+        len(seen) == {"mujoco": 5, "ablations": 8, "lambda": 8, "buffer": 5, "ppo-sensitivity": 5, "bounds": 1}[preset]
+    )
 
 
 def test_dry_run_applies_the_overrides_in_order(tmp_path):

@@ -282,14 +282,21 @@ def test_a_checkpoint_killed_at_random_moments_is_always_a_whole_one(tmp_path):
     assert len(seen) > 1  # the kills did land at different moments
 
 
-def test_the_checkpoint_machinery_is_the_same_text_in_the_four_scripts():
-    shared = ["load_torch_file", "save_atomic", "numpy_rng_state", "set_numpy_rng_state", "rng_states"]
-    shared += ["set_rng_states", "env_state", "set_env_state", "vector_env_state", "set_vector_env_state"]
-    shared += ["agent_state", "set_agent_state", "load_resume", "resumable_writer", "stop_signals"]
-    modules = [importlib.import_module(name) for name in SCRIPTS]
-    for fn in shared:
-        sources = {inspect.getsource(getattr(m, fn)) for m in modules}
-        assert len(sources) == 1, fn
+BANNER = "# ============ run plumbing, the same text in every script: nothing below this line touches the algorithm"
+
+
+def test_the_run_plumbing_is_the_same_text_in_the_four_scripts_from_its_banner_to_the_end():
+    """Everything from the banner on (checkpoints, resume, signals, logging, the Run object) is one text, copied
+    into each script: a change to one copy that is not made to all fails here."""
+    tails = {}
+    for name in SCRIPTS:
+        source = (ROOT / f"{name}.py").read_text()
+        assert source.count(BANNER) == 1, name
+        head, tail = source.split(BANNER)
+        tails[name] = tail
+        assert "class Run" in tail and "def train(" in head and "def main(" in head, name
+        assert head.index("def train(") < head.index("def main("), name  # train() and main() come before it
+    assert len(set(tails.values())) == 1, {name: len(tail) for name, tail in tails.items()}
 
 
 def test_a_resumed_writer_is_read_after_the_stopped_runs_file(tmp_path):

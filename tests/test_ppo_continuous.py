@@ -17,6 +17,7 @@ import torch
 from conftest import (
     assert_one_error_line,
     assert_one_video_per_evaluation,
+    assert_out_of_bounds_scalars_are_the_rollouts,
     assert_same_seed_gives_identical_metrics,
     count_real_env_steps,
     gae_case,
@@ -46,6 +47,7 @@ LOSS_KEYS = {
     "charts/SPS",
     "eval/episodic_return",
     "time/rollout_s",
+    "time/advantage_s",
     "time/update_s",
 }
 
@@ -58,8 +60,8 @@ def run(*flags):
 
 def check_run(out, hidden: int, layer_norms: int) -> dict:
     """The network shape a run built, and its scalars: every expected key, every value finite."""
-    modules = [*out.actor.modules(), *out.critic.modules()]
-    assert out.actor.mean[0].out_features == out.critic.net[0].out_features == hidden
+    modules = [*out.agent.actor.modules(), *out.agent.critic.modules()]
+    assert out.agent.actor.mean[0].out_features == out.agent.critic.net[0].out_features == hidden
     assert sum(isinstance(m, torch.nn.LayerNorm) for m in modules) == layer_norms
     scalars = read_scalars(out.run_dir)
     assert LOSS_KEYS <= set(scalars)
@@ -93,11 +95,11 @@ def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_
     assert adv[-1, 1].item() == pytest.approx(r[-1, 1] + gamma * vn[-1, 1] - v[-1, 1])
 
 
-def test_gaussian_log_prob_and_entropy_match_torch_normal():
+def test_policy_log_prob_and_gaussian_entropy_match_torch_normal():
     torch.manual_seed(0)
-    mean, log_std, action = torch.randn(50, 3), torch.randn(50, 3) * 0.5, torch.randn(50, 3) * 3
+    mean, log_std, u = torch.randn(50, 3), torch.randn(50, 3) * 0.5, torch.randn(50, 3) * 3
     dist = Normal(mean, log_std.exp())
-    torch.testing.assert_close(ppo.gaussian_log_prob(mean, log_std, action), dist.log_prob(action).sum(-1))
+    torch.testing.assert_close(ppo.policy_log_prob(mean, log_std, u), dist.log_prob(u).sum(-1))
     torch.testing.assert_close(ppo.gaussian_entropy(log_std), dist.entropy().sum(-1))
 
 
@@ -234,10 +236,10 @@ def test_batch_holds_only_real_transitions_and_truncations_keep_the_final_observ
     # the env got the clipped sample, the batch kept the unclipped one
     count_real_env_steps(
         steps,
-        *(flat[k] for k in ("obs", "actions", "rewards", "next_obs", "terminations", "dones")),
+        *(flat[k] for k in ("obs", "u", "rewards", "next_obs", "terminations", "dones")),
         env_action=lambda a: np.clip(a.numpy(), -3, 3),
     )
-    assert (flat["actions"].abs() > 3).any(-1).sum() >= 100
+    assert (flat["u"].abs() > 3).any(-1).sum() >= 100
     assert len(episodes) > 0 and all(length <= 6 for _, length, _ in episodes)
 
 
@@ -418,14 +420,14 @@ def test_every_figure1_flag_changes_what_it_names(in_tmp, monkeypatch, name):
         if name != "num-steps"
         else [3e-4, 2.25e-4, 1.5e-4, 0.75e-4]
     )
-    norm = out.normalizer
+    norm = out.agent.normalizer
     assert norm.norm_obs == (name != "no-norm-obs") and norm.norm_reward == (name != "no-norm-reward")
     assert (norm.obs_rms.count > 400) == (name != "no-norm-obs")  # 401 observations seen, or none
     assert (norm.ret_rms.count > 400) == (name != "no-norm-reward")
     # 8 Adam steps at lr 3e-4, 8 at 1.5e-4: a dominant entropy bonus moves every log-std up by the full 0.0036
     # (seen: 0.0036 x3); without it the policy gradient moves them by less, in mixed directions (seen: |x| <= 0.0028)
-    full_steps = torch.allclose(out.actor.log_std.detach(), torch.full((1, 3), 0.0036), atol=1e-4)
-    assert full_steps == (name == "ent-coef"), out.actor.log_std
+    full_steps = torch.allclose(out.agent.actor.log_std.detach(), torch.full((1, 3), 0.0036), atol=1e-4)
+    assert full_steps == (name == "ent-coef"), out.agent.actor.log_std
 
 
 # ---------------------------------------------------------------- 5. both configs, on MuJoCo and DM-Control
@@ -440,7 +442,7 @@ def test_both_configs_run_and_log(in_tmp, env_id, config):
         steps = [step for step, _ in scalars["charts/episodic_return"]]
         assert len(steps) > 5 and steps == sorted(steps) and 0 < steps[0] and steps[-1] <= 400
     else:
-        assert out.normalizer.obs_rms.mean.shape == (223,) and out.actor.log_std.shape == (1, 38)
+        assert out.agent.normalizer.obs_rms.mean.shape == (223,) and out.agent.actor.log_std.shape == (1, 38)
 
 
 # ---------------------------------------------------------------- 6. learning
@@ -500,13 +502,13 @@ def test_saved_model_restores_the_normaliser_and_reproduces_the_deterministic_ev
     reloaded = ppo.main(["--eval-checkpoint", path, "--eval-episodes", "3", "--seed", "7", "--no-cuda"])
     assert reloaded.eval_returns == out.eval_returns
     assert updates == []  # evaluation never touches the statistics
-    saved = out.normalizer.state_dict()
-    restored = reloaded.normalizer.state_dict()
+    saved = out.agent.normalizer.state_dict()
+    restored = reloaded.agent.normalizer.state_dict()
     assert restored["obs_rms_count"] == saved["obs_rms_count"] > 400  # the training statistics (401 observations)
     assert all(np.array_equal(restored[k], v) for k, v in saved.items()) and len(restored) == len(saved) == 7
     assert torch.load(path, weights_only=True)["eval_return"] == pytest.approx(np.mean(out.eval_returns))
     # without the statistics the same weights act differently: the normaliser is part of the model
-    agent, saved_args, _ = ppo.load_checkpoint(path, "cpu")
+    agent, saved_args = ppo.load_checkpoint(path, "cpu")
     fresh = ppo.evaluate(agent.actor, ppo.Normalizer(11, 1, 0.99), ppo.make_env(saved_args.env_id), 3, 7)
     assert fresh != out.eval_returns
 
@@ -570,8 +572,8 @@ def test_resume_goes_on_with_the_normaliser_and_the_annealed_learning_rate(in_tm
     assert out.run_dir == run_dir and out.global_step == 400
     lrs = read_scalars(run_dir)["charts/learning_rate"]
     assert [s for s, _ in lrs] == [200, 400] and [v for _, v in lrs] == pytest.approx([3e-4, 1.5e-4])
-    assert out.normalizer.obs_rms.count == pytest.approx(1e-4 + 401, abs=1e-9)
-    assert out.normalizer.ret_rms.count == pytest.approx(1e-4 + 400, abs=1e-9)
+    assert out.agent.normalizer.obs_rms.count == pytest.approx(1e-4 + 401, abs=1e-9)
+    assert out.agent.normalizer.ret_rms.count == pytest.approx(1e-4 + 400, abs=1e-9)
 
 
 def test_resume_of_a_dm_control_run_resets_the_envs_and_normalises_the_reset_observation(in_tmp, monkeypatch, capsys):
@@ -597,4 +599,18 @@ def test_resume_of_a_dm_control_run_resets_the_envs_and_normalises_the_reset_obs
     (obs, normalised, raw, returns), *_ = seen
     assert len(resets) == 2  # the fresh build's seeded reset, then the resume's
     assert np.array_equal(obs, normalised) and not np.allclose(obs, raw) and returns.tolist() == [0.0]
-    assert out.normalizer.obs_rms.count == pytest.approx(1e-4 + 402, abs=1e-9)  # two resets and 400 steps
+    assert out.agent.normalizer.obs_rms.count == pytest.approx(1e-4 + 402, abs=1e-9)  # two resets and 400 steps
+
+
+def test_out_of_bounds_figures_on_a_hand_made_box():
+    """Fig. 2b's unit is the Box's normalised one: on the Box [0, 4] x [-1, 1], u = 5 is 1.5 (0.5 outside) and
+    u = -3 is -3 (2 outside), so 2 of 4 components are out, by 2.5 / 4 on average over all four."""
+    actor = ppo.Actor(3, gym.spaces.Box(np.array([0.0, -1.0], np.float32), np.array([4.0, 1.0], np.float32)), 8, False)
+    x = actor.box_units(torch.tensor([[5.0, 0.5], [2.0, -3.0]]))
+    assert x.tolist() == [[1.5, 0.5], [0.0, -3.0]]
+    assert ppo.out_of_bounds(x) == (0.5, 2.5 / 4)
+
+
+def test_out_of_bounds_figures_are_logged_from_each_rollouts_unclipped_samples(in_tmp, monkeypatch):
+    # Hopper-v5: the Box is [-1, 1], so u is already in its units
+    assert_out_of_bounds_scalars_are_the_rollouts(ppo, monkeypatch, run)

@@ -118,7 +118,7 @@ def test_soft_rewards_targets_and_temperature_do_not_depend_on_the_action_bounds
         (in_tmp / str(low)).mkdir()
         monkeypatch.chdir(in_tmp / str(low))  # runs started within one second share a run name
         out = run("--total-timesteps", "600", "--seed", "2")
-        assert out.actor.action_scale[0].item() == pytest.approx(-low)
+        assert out.agent.actor.action_scale[0].item() == pytest.approx(-low)
         runs.append(read_scalars(out.run_dir))
     for key in (
         "losses/alpha",
@@ -289,7 +289,7 @@ def test_temperature_is_tuned_towards_minus_half_a_nat_per_action_dim(
     out = run("--total-timesteps", "200", "--learning-rate", "1e-5")
     entropy = read_scalars(out.run_dir)["losses/entropy"][0][1]
     assert entropy == pytest.approx(3 * entropy_per_dim, abs=0.15)  # Hopper: 3 action dims
-    assert (out.log_alpha.item() < 0) == (alpha_moves == "down")
+    assert (out.agent.log_alpha.item() < 0) == (alpha_moves == "down")
 
 
 def test_explained_variance_is_logged_and_rises_as_the_critics_fit(in_tmp):
@@ -349,16 +349,18 @@ def test_every_ablation_runs_and_logs(in_tmp, monkeypatch, env_id, name):
     assert [s for s, _ in scalars["losses/qf_loss"]] == [200, 400, 600]
     assert all(math.isfinite(v) for tag in LOSS_KEYS for _, v in scalars[tag])
     alphas = [v for _, v in scalars["losses/alpha"]]
-    # timed() sums each phase over the update's epochs: the per-step time is the phase's over its steps
+    # run.timed() sums each phase over the update's epochs: the per-step time is the phase's over its steps
     (critic_s, minibatches, step_ms) = (
         scalars[k][-1][1] for k in ("time/critic_s", "charts/critic_minibatches", "time/critic_step_ms")
     )
     assert step_ms == pytest.approx(1000 * critic_s / (2 * minibatches), rel=1e-4) and critic_s > 0
     # the flag changes what it names
-    ln_layers = [m for m in [*out.actor.modules(), *out.critics.modules()] if isinstance(m, ppo.BatchedLayerNorm)]
+    ln_layers = [
+        m for m in [*out.agent.actor.modules(), *out.agent.critics.modules()] if isinstance(m, ppo.BatchedLayerNorm)
+    ]
     assert len(ln_layers) == (0 if name == "no-layer-norm" else 4)
-    assert out.actor.bounded == (name != "unbounded")
-    assert out.critics.net[0].weight.shape[0] == (1 if name == "single-critic" else 2)
+    assert out.agent.actor.bounded == (name != "unbounded")
+    assert out.agent.critics.net[0].weight.shape[0] == (1 if name == "single-critic" else 2)
     assert len(out.buffer) == {"on-policy-critic": 200, "small-buffer": 200}.get(name, 400)
     if name == "no-entropy":
         assert alphas == [0.0, 0.0, 0.0]
@@ -386,6 +388,27 @@ def test_unbounded_actor_is_a_plain_gaussian_clipped_only_into_the_env():
     assert actor.env_action(u)[0].tolist() == [2.0, -1.0]  # 2*3 clipped to the bound, 2*(-0.5) kept
 
 
+def test_out_of_bounds_figures_on_a_hand_made_batch():
+    """Fig. 2b's two figures, in the Box's normalised units: 3 of 8 components lie outside [-1, 1], by 0.5, 2 and
+    0.25, so the share is 3/8 and the mean distance over all 8 components (2.75 / 8)."""
+    x = torch.tensor([[1.5, -0.2, 0.0, -3.0], [1.0, -1.0, 0.99, 1.25]])
+    fraction, error = ppo.out_of_bounds(x)
+    assert fraction == 3 / 8 and error == pytest.approx(2.75 / 8)
+    assert ppo.out_of_bounds(torch.tanh(torch.tensor([[20.0, -20.0, 3.0]]))) == (0.0, 0.0)  # tanh(20) rounds to 1
+
+
+def test_out_of_bounds_figures_are_logged_zero_for_the_tanh_actor_and_from_u_for_the_unbounded_one(in_tmp):
+    """PPO+ logs them in both actors: the tanh actor's actions never leave the Box (0 and 0); the unbounded actor's
+    rollout samples u are the policy actions and some leave it (its std starts at 1 with log-std 0's head)."""
+    bounded = read_scalars(run().run_dir)
+    assert [v for _, v in bounded["charts/out_of_bounds_fraction"]] == [0.0, 0.0]
+    assert [v for _, v in bounded["charts/out_of_bounds_error"]] == [0.0, 0.0]
+    unbounded = read_scalars(run("--no-bounded-actions").run_dir)
+    fractions = [v for _, v in unbounded["charts/out_of_bounds_fraction"]]
+    errors = [v for _, v in unbounded["charts/out_of_bounds_error"]]
+    assert all(0.1 < f < 0.6 for f in fractions) and all(0.0 < e < 1.0 for e in errors), (fractions, errors)
+
+
 def test_fixed_alpha_stays_fixed(in_tmp):
     out = run("--alpha", "0.2")
     assert [round(v, 6) for _, v in read_scalars(out.run_dir)["losses/alpha"]] == [0.2, 0.2]
@@ -399,7 +422,7 @@ def test_the_checkpoint_stores_the_log_alpha_the_run_used(in_tmp, flags, kind):
     saved = torch.load(f"{out.run_dir}/ppo_plus_continuous.cleanrl_model", weights_only=False)["log_alpha"]
     last_logged = read_scalars(out.run_dir)["losses/alpha"][-1][1]
     assert saved.exp().item() == pytest.approx(last_logged, rel=1e-6, abs=0)
-    assert out.log_alpha.requires_grad == (kind == "tuned")
+    assert out.agent.log_alpha.requires_grad == (kind == "tuned")
     expected = {"tuned": lambda v: 0 < v < 1, "fixed": lambda v: v == pytest.approx(0.2), "zero": lambda v: v == 0}
     assert expected[kind](saved.exp().item()), saved
     assert (saved.item() == -math.inf) == (kind == "zero")

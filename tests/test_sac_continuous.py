@@ -82,7 +82,7 @@ def random_batch(n=64, obs_dim=5, act_dim=2, seed=1):
 def test_log_prob_is_finite_for_any_u_and_matches_float64():
     u = torch.linspace(-50, 50, 20001).unsqueeze(-1)
     mean, log_std = u + 1.2 * torch.sin(3 * u), torch.full_like(u, -0.2)
-    logp = sac.tanh_log_prob(mean, log_std, u, torch.ones(1))
+    logp = sac.policy_log_prob(mean, log_std, u, torch.ones(1))
     assert torch.isfinite(logp).all()
     # float64 reference through log(1 - tanh(u)^2) = -2 log cosh(u), accurate on all of [-50, 50]
     u64 = u.double()
@@ -99,7 +99,7 @@ def test_log_prob_equals_torch_tanh_transformed_normal_with_rescaling():
     scale, bias = (high - low) / 2, (high + low) / 2
     mean, log_std = torch.randn(500, 2), torch.rand(500, 2) - 1.0
     u = torch.rand(500, 2) * 4 - 2  # |u| < 2, where the reference's atanh is exact to float64
-    ours = sac.tanh_log_prob(mean, log_std, u, scale)
+    ours = sac.policy_log_prob(mean, log_std, u, scale)
     dist = TransformedDistribution(
         Normal(mean.double(), log_std.double().exp()), [TanhTransform(), AffineTransform(bias.double(), scale.double())]
     )
@@ -113,7 +113,8 @@ def test_actor_samples_inside_the_bounds_with_clamped_log_std_and_tanh_mean_eval
     with torch.no_grad():
         actor.fc_logstd.bias.fill_(100.0)  # saturates the tanh log-std squash at LOG_STD_MAX
         obs = 10 * torch.randn(1000, 3)
-        actions, logp = actor.sample(obs)
+        u, logp = actor.sample(obs)
+        actions = actor.env_action(actor.squash(u))
         mean, log_std = actor(obs)
     assert torch.isfinite(logp).all()
     assert torch.allclose(log_std, torch.full_like(log_std, float(sac.LOG_STD_MAX)))
@@ -137,13 +138,13 @@ def test_buffer_holds_only_real_transitions_and_truncations_keep_the_final_obser
             actions = envs.action_space.sample()
         else:
             with torch.inference_mode():
-                actions = actor.sample(torch.as_tensor(obs))[0].numpy()
+                actions = actor.env_action(actor.squash(actor.sample(torch.as_tensor(obs))[0])).numpy()
         obs, done = sac.env_step(envs, buffer, obs, actions)
         episodes += done
 
     assert len(buffer) == 600
     truncations, terminations = count_real_env_steps(steps, *(field[: len(buffer)] for field in buffer.fields()))
-    assert len(episodes) == truncations + terminations and all(length <= 6 for _, length in episodes)
+    assert len(episodes) == truncations + terminations and all(length <= 6 for _, length, _ in episodes)
 
 
 def test_replay_buffer_is_fifo_and_samples_only_filled_rows():
@@ -163,19 +164,20 @@ def test_replay_buffer_is_fifo_and_samples_only_filled_rows():
 def test_targets_take_the_min_of_the_target_critics_bootstrap_truncations_and_not_terminations():
     _, fast, _ = plain_and_fast()
     with torch.no_grad():
-        fast.qf_target.weights[-1][1].mul_(3.0)  # make the two target critics disagree
+        fast.target_critics.weights[-1][1].mul_(3.0)  # make the two target critics disagree
     final_obs, reset_obs = torch.randn(1, 5), torch.randn(1, 5)
     # rows: truncated (s' = the true final observation, terminated = 0), terminated, and the same
     # truncated step had s' wrongly been the reset observation
     next_obs = torch.cat([final_obs, final_obs, reset_obs])
     rewards, terminations, alpha = torch.tensor([1.0, 1.0, 1.0]), torch.tensor([0.0, 1.0, 0.0]), torch.tensor(0.3)
     torch.manual_seed(3)
-    y = sac.soft_q_targets(fast.qf_target, fast.actor, next_obs, rewards, terminations, 0.9, alpha)
+    y = sac.soft_q_targets(fast.target_critics, fast.actor, next_obs, rewards, terminations, 0.9, alpha)
     torch.manual_seed(3)
     with torch.no_grad():
-        next_actions, logp = fast.actor.sample(next_obs)
-        q = fast.qf_target(next_obs, next_actions)
-        q_online = fast.qf(next_obs, next_actions)
+        u, logp = fast.actor.sample(next_obs)
+        next_actions = fast.actor.env_action(fast.actor.squash(u))
+        q = fast.target_critics(next_obs, next_actions)
+        q_online = fast.critics(next_obs, next_actions)
     assert not torch.allclose(q[0], q[1]) and not torch.allclose(q, q_online)
     expected = 1.0 + 0.9 * (torch.minimum(q[0], q[1]) - alpha * logp)
     torch.testing.assert_close(y[[0, 2]], expected[[0, 2]])
@@ -186,15 +188,15 @@ def test_targets_take_the_min_of_the_target_critics_bootstrap_truncations_and_no
 def test_polyak_update_moves_every_target_tensor_by_tau():
     _, fast, _ = plain_and_fast()
     with torch.no_grad():
-        for p in fast.qf.parameters():
+        for p in fast.critics.parameters():
             p.add_(torch.randn_like(p))
-    online = [p.clone() for p in fast.qf.parameters()]
-    before = [p.clone() for p in fast.qf_target.parameters()]
-    sac.polyak_update(fast.qf, fast.qf_target, 0.005)
-    for new, old, theta, now in zip(fast.qf_target.parameters(), before, online, fast.qf.parameters()):
+    online = [p.clone() for p in fast.critics.parameters()]
+    before = [p.clone() for p in fast.target_critics.parameters()]
+    sac.polyak_update(fast.critics, fast.target_critics, 0.005)
+    for new, old, theta, now in zip(fast.target_critics.parameters(), before, online, fast.critics.parameters()):
         torch.testing.assert_close(new, 0.005 * theta + 0.995 * old)
         assert torch.equal(now, theta)  # the online critics are left alone
-    assert not any(p.requires_grad for p in fast.qf_target.parameters())
+    assert not any(p.requires_grad for p in fast.target_critics.parameters())
 
 
 # ---------------------------------------------------------------- 4. the batched twin critic and the fast update
@@ -202,7 +204,7 @@ def test_twin_critic_computes_exactly_two_separate_critics_values_and_gradients(
     plain, fast, _ = plain_and_fast()
     obs, actions = torch.randn(64, 5), torch.randn(64, 2)
     separate = [net(torch.cat([obs, actions], 1)).view(-1) for net in (plain.qf1, plain.qf2)]
-    twin = fast.qf(obs, actions)
+    twin = fast.critics(obs, actions)
     assert twin.shape == (2, 64)
     torch.testing.assert_close(twin, torch.stack(separate), rtol=1e-6, atol=1e-6)
     (separate[0] ** 2 + separate[1] * 3).sum().backward()
@@ -210,14 +212,15 @@ def test_twin_critic_computes_exactly_two_separate_critics_values_and_gradients(
     for k, net in enumerate((plain.qf1, plain.qf2)):
         linears = [m for m in net if isinstance(m, torch.nn.Linear)]
         for layer, lin in enumerate(linears):
-            torch.testing.assert_close(fast.qf.weights[layer].grad[k], lin.weight.grad.T, rtol=1e-5, atol=1e-6)
-            torch.testing.assert_close(fast.qf.biases[layer].grad[k, 0], lin.bias.grad, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(fast.critics.weights[layer].grad[k], lin.weight.grad.T, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(fast.critics.biases[layer].grad[k, 0], lin.bias.grad, rtol=1e-5, atol=1e-6)
 
 
 def test_fast_update_gives_the_same_weights_as_the_plain_cleanrl_update():
     """Batched critic, fused Adam, foreach Polyak, no critic grads in the actor step: the same update."""
     plain, fast, args = plain_and_fast()
-    initial = {name: [p.clone() for p in getattr(fast, name).parameters()] for name in ("actor", "qf", "qf_target")}
+    names = ("actor", "critics", "target_critics")
+    initial = {name: [p.clone() for p in getattr(fast, name).parameters()] for name in names}
     for step in range(6):
         batch = random_batch(seed=step)
         torch.manual_seed(100 + step)
@@ -258,10 +261,11 @@ def test_delayed_policy_updates_count_as_cleanrl(in_tmp):
         return next(iter(opt.state.values()))["step"].item()
 
     agent = out.agent
-    assert (steps(agent.q_optimizer), steps(agent.actor_optimizer), steps(agent.a_optimizer)) == (199, 198, 198)
+    counts = steps(agent.critic_optimizer), steps(agent.actor_optimizer), steps(agent.alpha_optimizer)
+    assert counts == (199, 198, 198)
     out = run("--no-autotune", "--alpha", "0.1", "--policy-frequency", "3")
     assert steps(out.agent.actor_optimizer) == 66 * 3  # at 102, 105, ..., 297: 66 policy updates of 3 steps
-    assert out.agent.a_optimizer is None and out.agent.alpha.item() == pytest.approx(0.1)
+    assert out.agent.alpha_optimizer is None and out.agent.alpha.item() == pytest.approx(0.1)
 
 
 # ---------------------------------------------------------------- 5. runs on MuJoCo and DM-Control
@@ -286,7 +290,7 @@ def test_two_envs_take_one_update_per_vector_step(in_tmp):
     out = run("--num-envs", "2", "--total-timesteps", "400")
     assert len(out.buffer) == 400
     # vector steps 0..199 at global steps 0, 2, ..., 398; updates from global step 102: 149 of them
-    assert next(iter(out.agent.q_optimizer.state.values()))["step"].item() == 149
+    assert next(iter(out.agent.critic_optimizer.state.values()))["step"].item() == 149
 
 
 def test_evaluation_follows_the_ppo_plus_protocol(monkeypatch):
@@ -350,7 +354,7 @@ def test_saved_model_reproduces_the_deterministic_eval_return(in_tmp):
     ckpt = torch.load(path, weights_only=True)  # tensors and plain data only
     assert ckpt["eval_return"] == pytest.approx(np.mean(out.eval_returns)) and ckpt["global_step"] == 300
     agent, _ = sac.load_checkpoint(path, "cpu")
-    for name in ("qf", "qf_target"):
+    for name in ("critics", "target_critics"):
         for p, q in zip(getattr(agent, name).parameters(), getattr(out.agent, name).parameters()):
             assert torch.equal(p, q)
     assert out.agent.log_alpha.item() != 0.0  # the temperature was tuned, and it comes back
@@ -362,7 +366,7 @@ def test_a_fixed_alpha_checkpoint_has_no_log_alpha_and_reloads_its_alpha(in_tmp)
     path = f"{out.run_dir}/sac_continuous.cleanrl_model"
     assert "log_alpha" not in torch.load(path, weights_only=True) and out.agent.log_alpha is None
     agent, _ = sac.load_checkpoint(path, "cpu")
-    assert agent.log_alpha is None and agent.alpha.item() == pytest.approx(0.1) and agent.a_optimizer is None
+    assert agent.log_alpha is None and agent.alpha.item() == pytest.approx(0.1) and agent.alpha_optimizer is None
 
 
 def test_missing_checkpoint_is_one_error_line():
@@ -408,17 +412,16 @@ def test_the_agent_state_brings_back_the_temperature_tuned_or_fixed(flags, tmp_p
     agent = sac.build(args, 5, space, torch.device("cpu"))
     for step in range(3):
         sac.update(agent, random_batch(seed=step), True, True, args)
-    state = weights_only_round_trip(sac.agent_state(agent), tmp_path)
+    state = weights_only_round_trip(sac.state_of(agent), tmp_path)
     # networks, optimisers and tensors only: autotune and target_entropy are rebuilt from the args
-    keys = {"actor", "qf", "qf_target", "alpha", "q_optimizer", "actor_optimizer"}
-    assert state.keys() == keys | ({"log_alpha", "a_optimizer"} if args.autotune else set())
+    keys = {"actor", "critics", "target_critics", "alpha", "critic_optimizer", "actor_optimizer"}
+    assert state.keys() == keys | ({"log_alpha", "alpha_optimizer"} if args.autotune else set())
 
     torch.manual_seed(1)
     restored = sac.build(args, 5, space, torch.device("cpu"))
-    restored.alpha = torch.full_like(
-        restored.alpha, 0.5
-    )  # what a resumed run uses is the checkpoint's alpha, not build()'s
-    sac.set_agent_state(restored, state)
+    # what a resumed run uses is the checkpoint's alpha, not build()'s
+    restored.alpha = torch.full_like(restored.alpha, 0.5)
+    sac.set_state(restored, state)
     if args.autotune:
         assert agent.log_alpha.item() < 0 and torch.equal(restored.log_alpha, agent.log_alpha)
     else:
@@ -428,7 +431,7 @@ def test_the_agent_state_brings_back_the_temperature_tuned_or_fixed(flags, tmp_p
     for learner in (agent, restored):
         torch.manual_seed(2)
         sac.update(learner, random_batch(seed=9), True, True, args)
-    for name in ("actor", "qf", "qf_target"):
+    for name in ("actor", "critics", "target_critics"):
         for p, q in zip(getattr(agent, name).parameters(), getattr(restored, name).parameters()):
             assert torch.equal(p, q)
     assert torch.equal(restored.alpha, agent.alpha)
@@ -436,7 +439,7 @@ def test_the_agent_state_brings_back_the_temperature_tuned_or_fixed(flags, tmp_p
 
 def test_resumes_in_the_warm_up_and_between_delayed_actor_updates_log_the_uninterrupted_run(in_tmp, monkeypatch):
     """In-process resumes from a copy of the checkpoint at step 50 (random warm-up: the action space's RNG) and at
-    step 200 (with --policy-frequency 3 the actor loss logged at 201 is the one of step 199: `out` is carried)."""
+    step 200 (with --policy-frequency 3 the actor loss logged at 201 is the one of step 199: `losses` is carried)."""
     keep, save_atomic = {50: in_tmp / "at50", 200: in_tmp / "at200"}, sac.save_atomic
 
     def save_and_keep(obj, path):
@@ -462,13 +465,13 @@ def test_resumes_in_the_warm_up_and_between_delayed_actor_updates_log_the_uninte
     for step, folder in keep.items():
         saved = torch.load(folder / sac.CHECKPOINT, weights_only=True)
         assert saved["buffer"]["size"] == step and len(saved["buffer"]["obs"]) == step
-        assert ("actor_loss" in saved["out"]) == (step == 200)
+        assert ("actor_loss" in saved["losses"]) == (step == 200)
         resumed = sac.main(["--resume", str(folder)])
         assert resumed.run_dir == str(folder) and not (folder / sac.CHECKPOINT).exists()
         got = read_scalars(folder)
         assert min(s for values in got.values() for s, _ in values) == step + 1  # charts/SPS at iteration `step`
         assert learning(got, 0) == learning(expected, step)
-        for p, q in zip(resumed.actor.parameters(), full.actor.parameters()):
+        for p, q in zip(resumed.agent.actor.parameters(), full.agent.actor.parameters()):
             assert torch.equal(p, q)
     assert dict(expected["losses/actor_loss"])[201] == dict(read_scalars(keep[200])["losses/actor_loss"])[201]
 

@@ -19,6 +19,7 @@ import torch
 from conftest import (
     assert_one_error_line,
     assert_one_video_per_evaluation,
+    assert_out_of_bounds_scalars_are_the_rollouts,
     assert_same_seed_gives_identical_metrics,
     count_real_env_steps,
     gae_case,
@@ -63,8 +64,9 @@ def fixed_batch(seed=0, n=1024, obs_dim=3, act_dim=2, hidden=16):
     actor = trpo.Actor(obs_dim, box(act_dim), hidden)
     obs = torch.randn(n, obs_dim)
     with torch.no_grad():
-        u = actor.sample(obs)
-        logp = trpo.gaussian_log_prob(*actor(obs), u)
+        mean, log_std = actor(obs)
+        u = mean + log_std.exp() * torch.randn_like(mean)  # as collect_rollout draws it
+        logp = trpo.policy_log_prob(mean, log_std, u)
     adv = -(u - 0.5).pow(2).sum(-1)
     return actor, obs, u, logp, (adv - adv.mean()) / adv.std()
 
@@ -289,7 +291,7 @@ def test_tiny_runs_log_every_scalar(in_tmp, env_id):
     assert all(0 <= v <= 0.01 * (1 + 1e-4) for _, v in scalars["losses/kl"])
     assert all(v in range(0, 11) for _, v in scalars["losses/line_search_steps"])
     assert all(v > 0 for _, v in scalars["losses/value_loss"])
-    assert out.normalizer.obs_rms.count > 512  # the observations went through the running statistics
+    assert out.agent.normalizer.obs_rms.count > 512  # the observations went through the running statistics
     if env_id == "Hopper-v5":
         steps = [step for step, _ in scalars["charts/episodic_return"]]  # random Hopper falls within dozens of steps
         assert len(steps) > 5 and steps == sorted(steps) and 0 < steps[0] and steps[-1] <= 512
@@ -297,10 +299,10 @@ def test_tiny_runs_log_every_scalar(in_tmp, env_id):
 
 def test_normalisation_flags_switch_the_normaliser_off(in_tmp):
     out = run("--no-norm-obs", "--no-norm-reward", "--no-norm-adv")
-    assert out.normalizer.obs_rms.count == out.normalizer.ret_rms.count == 1e-4  # never updated
+    assert out.agent.normalizer.obs_rms.count == out.agent.normalizer.ret_rms.count == 1e-4  # never updated
     assert all(math.isfinite(v) for _, v in read_scalars(out.run_dir)["losses/value_loss"])
     x = np.array([[100.0] * 11])
-    assert np.array_equal(out.normalizer.observation(x, update=True), x.astype(np.float32))
+    assert np.array_equal(out.agent.normalizer.observation(x, update=True), x.astype(np.float32))
 
 
 def test_a_rejected_step_leaves_the_policy_unchanged_and_is_logged(in_tmp):
@@ -310,8 +312,8 @@ def test_a_rejected_step_leaves_the_policy_unchanged_and_is_logged(in_tmp):
     assert [v for _, v in scalars["losses/rejected_updates"]] == [1.0, 2.0]
     assert [v for _, v in scalars["losses/kl"]] == [0.0, 0.0]
     torch.manual_seed(4)  # the actor is the first thing train() draws from torch's RNG
-    initial = trpo.Actor(out.actor.mean[0].in_features, gym.make("Hopper-v5").action_space, 16)
-    assert all(torch.equal(p, q) for p, q in zip(out.actor.parameters(), initial.parameters()))
+    initial = trpo.Actor(out.agent.actor.mean[0].in_features, gym.make("Hopper-v5").action_space, 16)
+    assert all(torch.equal(p, q) for p, q in zip(out.agent.actor.parameters(), initial.parameters()))
 
 
 # ---------------------------------------------------------------- 4b. --config paper: CleanRL PR 435, launcher's values
@@ -463,7 +465,7 @@ def test_paper_line_search_shrinks_or_rejects_a_full_step_that_breaks_the_kl_bou
     with torch.no_grad():
         mean, log_std = actor(obs)
         u = mean + log_std.exp() * z
-        logp = trpo.gaussian_log_prob(mean, log_std, u)
+        logp = trpo.policy_log_prob(mean, log_std, u)
     adv = (z.pow(2) - 1).sum(-1)
     adv = (adv - adv.mean()) / adv.std()
     d_full = math.sqrt(paper.target_kl / (1 + paper.cg_damping / 2))
@@ -564,13 +566,13 @@ def test_saved_model_reproduces_the_deterministic_eval_return_with_frozen_normal
     saved = torch.load(path, weights_only=True)  # tensors and plain data only: no numpy arrays or scalars
     assert saved["eval_return"] == pytest.approx(np.mean(out.eval_returns))
     assert all(torch.is_tensor(v) or type(v) is float for v in saved["normalizer"].values())
-    assert all(np.array_equal(saved["normalizer"][k], v) for k, v in out.normalizer.state_dict().items())
+    assert all(np.array_equal(saved["normalizer"][k], v) for k, v in out.agent.normalizer.state_dict().items())
     reloaded = trpo.main(["--eval-checkpoint", path, "--eval-episodes", "3", "--seed", "7", "--no-cuda"])
     assert reloaded.eval_returns == out.eval_returns
     # evaluation used the saved statistics and left them as they were
-    assert all(np.array_equal(saved["normalizer"][k], v) for k, v in reloaded.normalizer.state_dict().items())
+    assert all(np.array_equal(saved["normalizer"][k], v) for k, v in reloaded.agent.normalizer.state_dict().items())
     identity = trpo.Normalizer(11, 2, 0.99, norm_obs=False)
-    unnormalised = trpo.evaluate(out.actor, identity, trpo.make_env("Hopper-v5"), 3, 7, "cpu")
+    unnormalised = trpo.evaluate(out.agent.actor, identity, trpo.make_env("Hopper-v5"), 3, 7, "cpu")
     assert unnormalised != out.eval_returns  # so the statistics matter to the reproduced return
 
 
@@ -701,3 +703,9 @@ def test_dm_control_resume_resets_the_envs_through_the_normaliser(in_tmp, monkey
     assert count == saved["obs_rms_count"] + 2 and not returns.any()  # two reset observations, no return going on
     assert next_obs.dtype == np.float32 and np.abs(next_obs).max() <= 10.0
     assert out.global_step == 768 and [s for s, _ in read_scalars(out.run_dir)["losses/kl"]] == [256, 512, 768]
+
+
+def test_out_of_bounds_figures_are_logged_from_each_rollouts_unclipped_samples(in_tmp, monkeypatch):
+    """TRPO's u lives in the Box's normalised units already: Fig. 2b's figures are those of u itself."""
+    assert_out_of_bounds_scalars_are_the_rollouts(trpo, monkeypatch, run)
+    assert trpo.out_of_bounds(torch.tensor([[1.5, -0.2], [-3.0, 1.0]])) == (0.5, 2.5 / 4)
