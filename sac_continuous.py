@@ -361,6 +361,13 @@ def loss_scalars(losses: dict, alpha: torch.Tensor) -> dict:
     }
 
 
+def sps_after_warmup(warmup: dict, env_steps: int, elapsed: float) -> dict:
+    """charts/SPS_after_warmup: the env steps per second since the first update ({} until there is one); warmup
+    holds that update's env step and the run's elapsed seconds then, env_steps counts as CleanRL's global_step."""
+    steps = env_steps - warmup["step"] if warmup else 0
+    return {"charts/SPS_after_warmup": int(steps / (elapsed - warmup["elapsed"]))} if steps > 0 else {}
+
+
 class ReplayBuffer:
     """Preallocated FIFO replay memory of (s, a, r, s', terminated), a the env action, s' the true next observation."""
 
@@ -540,8 +547,7 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
 
         # ---- log CleanRL's keys every --log-every steps; charts/SPS, and after the warm-up, also at the last step
         if iteration % args.log_every == 0 or run.last:
-            steps = iteration * args.num_envs - warmup["step"] if warmup else 0  # env steps from the first update on
-            sps = {"charts/SPS_after_warmup": int(steps / (run.elapsed() - warmup["elapsed"]))} if steps > 0 else {}
+            sps = sps_after_warmup(warmup, iteration * args.num_envs, run.elapsed())
             run.log({**(loss_scalars(losses, agent.alpha) if iteration % args.log_every == 0 else {}), **sps})
         run.evaluate(lambda: evaluate(actor, eval_env, args.eval_episodes, args.seed, device))
         run.end_iteration(next_obs)
