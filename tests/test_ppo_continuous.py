@@ -527,7 +527,7 @@ def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
 
 # ---------------------------------------------------------------- 10. --resume: the preset, the normaliser, the lr
 def stopped_after_one_update(*flags) -> str:
-    """A TINY run stopped as by SIGTERM at its first update boundary -> its run folder, holding the checkpoint."""
+    """A TINY run stopped as by SIGTERM after its first update -> its run folder, holding the checkpoint."""
     args = ppo.parse_args([*TINY, "--minibatch-size", "50", *flags])
     ppo.check_args(args)
     with pytest.raises(SystemExit) as stopped:
