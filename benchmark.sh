@@ -149,8 +149,16 @@ checkpoint_of() {  # config env seed -> the latest of its run folders that holds
 # the run's command, started in the background so that a signal reaches this shell while it waits: SIGTERM or
 # SIGINT here (the local sweep's on_signal, Slurm's scancel, --signal-lead's USR1 in a task) is passed on to the
 # run as SIGTERM, and the run checkpoints at its next update and exits 143
-RUN_PID="" STOPPING=0
-stop_run() { STOPPING=1; [[ -z "$RUN_PID" ]] || kill -TERM "$RUN_PID" 2>/dev/null; }
+RUN_PID="" STOPPING=0 TRAPPED=0
+stop_run() { STOPPING=1 TRAPPED=1; [[ -z "$RUN_PID" ]] || kill -TERM "$RUN_PID" 2>/dev/null; }
+# pid -> the run's own exit status. A trapped signal ends `wait` early with 128 + its number, and the run may end
+# while the trap runs (a Ctrl-C reaches it too): so wait again until a wait ends untrapped; bash keeps the status
+# of a child it has reaped, and the next wait returns it
+wait_run() {
+  local rc
+  while TRAPPED=0; wait "$1"; rc=$?; ((TRAPPED)); do :; done
+  return "$rc"
+}
 run_one() {  # label threads where name env seed cmd -> the run's exit status
   trap stop_run TERM INT  # (Ctrl-C signals the run itself as well; a run keeps the first signal it gets)
   local label="$1" threads="$2" where="$3" name="$4" env="$5" seed="$6" cmd="$7" base rc start=$SECONDS d lock
@@ -183,7 +191,7 @@ run_one() {  # label threads where name env seed cmd -> the run's exit status
     (cd "$OUT" && OMP_NUM_THREADS="$threads" exec bash -c "$run") >>"$base.log" 2>&1 </dev/null &
     RUN_PID=$!
     ((!STOPPING)) || kill -TERM "$RUN_PID" 2>/dev/null  # a signal just before it started
-    while :; do wait "$RUN_PID"; rc=$?; kill -0 "$RUN_PID" 2>/dev/null || break; done  # a trap ends a wait early
+    wait_run "$RUN_PID"; rc=$?
     RUN_PID=""
   fi
   if ((rc == 0)); then

@@ -67,8 +67,12 @@ argv = sys.argv[1:]
 val = lambda flag: argv[argv.index(flag) + 1]
 record = lambda **kw: open(os.environ["FAKE_RECORD"], "a").write(json.dumps(dict(pid=os.getpid(), **kw)) + "\\n")
 stop = []
+def on_signal(signum, frame):  # the first signal is kept and later ones ignored, also while Python shuts down
+    stop.append(signum)
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, signal.SIG_IGN)
 for s in (signal.SIGTERM, signal.SIGINT):
-    signal.signal(s, lambda signum, frame: stop.append(signum))
+    signal.signal(s, on_signal)
 start, trained = time.time(), 0.0
 record(event="start", argv=argv, omp=os.environ.get("OMP_NUM_THREADS"), cwd=os.getcwd(), time=start)
 if "--resume" in argv:

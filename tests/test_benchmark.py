@@ -459,6 +459,24 @@ def test_ctrl_c_lets_every_run_checkpoint_and_the_next_sweep_resumes_them(tmp_pa
     assert len(list((out / "runs").iterdir())) == 4 and len(list((out / "logs").glob("*/*.done"))) == 4
 
 
+@pytest.mark.parametrize("run_seconds, trap_seconds", [(0.2, 0.5), (0.5, 0.0)])
+def test_a_worker_records_its_runs_own_exit_status_when_a_signal_interrupts_its_wait(run_seconds, trap_seconds):
+    """A trapped signal ends bash's `wait` early with 128 + its number. Where the run ends while the trap runs (a
+    Ctrl-C reaches the run and its worker at once), the status must still be the run's own: CI once recorded a run
+    that exited 130 as 143, the TERM its worker had been sent. Here the run exits 7 at run_seconds and USR1 comes
+    at 0.1 s, its trap taking trap_seconds."""
+    text = Path(BENCH).read_text()
+    wait_run = text[text.index("wait_run() {") : text.index("\n}\n", text.index("wait_run() {")) + 3]
+    script = f"""{wait_run}
+trap 'TRAPPED=1; sleep {trap_seconds}' USR1
+sh -c 'sleep {run_seconds}; exit 7' & run=$!
+(sleep 0.1; kill -USR1 $$) &
+wait_run "$run"; echo "status $?"
+"""
+    res = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=30)
+    assert res.stdout == "status 7\n", res.stderr
+
+
 def test_a_sweep_stopped_by_sigterm_resumes_the_runs_with_a_checkpoint_and_restarts_the_others(tmp_path, fake_python):
     """kill <pid> (TERM to benchmark.sh alone): it passes the signal on, and each run checkpoints and stops. The next
     sweep resumes a run whose folder holds a checkpoint, removing that run's older folders, and restarts in a fresh
