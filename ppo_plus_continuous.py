@@ -202,7 +202,8 @@ class BatchedLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(n, 1, fan_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.matmul(x, self.weight) + self.bias
+        # the bias added inside the matmul (speed: 6% of a layer's matmul+add at [2, 250, 256] on CPU)
+        return torch.baddbmm(self.bias, x.expand(len(self.weight), *x.shape[-2:]), self.weight)
 
 
 class BatchedLayerNorm(nn.Module):
@@ -217,6 +218,15 @@ class BatchedLayerNorm(nn.Module):
         return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)
 
 
+class Tanh(nn.Module):
+    """tanh(x) = 2 sigmoid(2x) - 1: the same function, within 2e-7 of float64's tanh in float32 (torch's own is within
+    4e-8). Speed: torch's CPU tanh (Sleef's 1-ulp one) takes 2.1x as long forward (449 against 217 us on [2, 250,
+    256]), and forward and backward 1.1x; the soft values and the critics' targets only run forward."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(2.0 * x) * 2.0 - 1.0
+
+
 def batched_mlp(n: int, fan_in: int, fan_out: int, hidden: int, layer_norm: bool, out_std: float) -> nn.Sequential:
     """`n` MLPs fan_in -> hidden -> hidden -> fan_out with tanh activations and optional LayerNorm (Table 2)."""
     layers = []
@@ -224,7 +234,7 @@ def batched_mlp(n: int, fan_in: int, fan_out: int, hidden: int, layer_norm: bool
         layers.append(BatchedLinear(n, size_in, hidden, std=math.sqrt(2)))
         if layer_norm:
             layers.append(BatchedLayerNorm(n, hidden))
-        layers.append(nn.Tanh())
+        layers.append(Tanh())
     layers.append(BatchedLinear(n, hidden, fan_out, std=out_std))
     return nn.Sequential(*layers)
 
@@ -271,6 +281,41 @@ class Actor(nn.Module):
         return (self.action_bias + self.action_scale * x).clamp(self.action_low, self.action_high)
 
 
+def to_numpy(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy().copy()
+
+
+class NumpyActor:
+    """A NumPy snapshot of the actor for acting one env step at a time: the same function (float32, np.tanh) with
+    none of torch's per-op overhead. Speed: a rollout step, env included, 0.37 ms instead of 0.65 on Hopper-v5 and
+    0.56 instead of 0.80 on Ant-v5 (benchmarks/ppo_plus_speed.py, docs/results.md)."""
+
+    def __init__(self, actor: Actor):
+        self.layers = [(type(layer), [to_numpy(p[0]) for p in layer.parameters()]) for layer in actor.net]
+        self.bounded = actor.bounded
+        self.low, self.high, self.scale, self.bias = (
+            to_numpy(b) for b in (actor.action_low, actor.action_high, actor.action_scale, actor.action_bias)
+        )
+
+    def __call__(self, obs: np.ndarray) -> tuple:
+        """[N, obs] -> mean, log_std, each [N, act]."""
+        x = obs.astype(np.float32)
+        for kind, params in self.layers:
+            if kind is BatchedLinear:
+                x = x @ params[0] + params[1]
+            elif kind is BatchedLayerNorm:
+                centred = x - x.mean(-1, keepdims=True)
+                x = centred / np.sqrt((centred * centred).mean(-1, keepdims=True) + 1e-5) * params[0] + params[1]
+            else:
+                x = np.tanh(x)
+        mean, log_std = np.split(x, 2, axis=-1)
+        return mean, np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+    def env_action(self, u: np.ndarray) -> np.ndarray:
+        """Actor.env_action(Actor.squash(u))."""
+        return np.clip(self.bias + self.scale * (np.tanh(u) if self.bounded else u), self.low, self.high)
+
+
 class Critics(nn.Module):
     """`num_critics` Q-networks Q_i(s, a) as one batched network, no target networks (Algorithm 1)."""
 
@@ -311,6 +356,14 @@ def critic_targets(critics, actor, next_obs, rewards, terminations, gamma: float
         if min_target:
             q_next = q_next.min(0, keepdim=True).values.expand_as(q_next)
         return rewards + gamma * (1.0 - terminations) * (q_next - alpha * logp)
+
+
+def critic_loss(critics, actor, minibatch, gamma: float, alpha, min_target: bool) -> tuple:
+    """Algorithm 1 line 14: the sum over critics of the mean squared error to their targets; returns it and Q(s, a)."""
+    obs, actions, rewards, next_obs, terminations = minibatch
+    targets = critic_targets(critics, actor, next_obs, rewards, terminations, gamma, alpha, min_target)
+    q_values = critics(obs, actions)
+    return F.mse_loss(q_values, targets, reduction="none").mean(1).sum(), q_values
 
 
 def soft_values(critics, actor, obs, alpha, num_samples: int, chunk: int = 500) -> torch.Tensor:
@@ -443,6 +496,50 @@ class ReplayBuffer:
             getattr(self, name)[: self.size] = state[name]
 
 
+# ---------------------------------------------------------------- the update's two passes
+def critic_pass(agent, buffer, minibatches, alpha, args) -> tuple:
+    """Algorithm 1 lines 11-15: one critic step on each minibatch of B. Returns the last step's loss and Q(s, a)."""
+    batch = buffer.get(minibatches)  # speed: one gather per field for the pass, [n, minibatch, ...], not n per field
+    for k in range(len(minibatches)):
+        minibatch = tuple(field[k] for field in batch)
+        qf_loss, q_values = critic_loss(agent.critics, agent.actor, minibatch, args.gamma, alpha, args.min_target)
+        agent.critic_optimizer.zero_grad(set_to_none=True)
+        qf_loss.backward()
+        agent.critic_optimizer.step()
+    return qf_loss, q_values
+
+
+def actor_pass(agent, D: dict, advantages, target_entropy: float, args) -> dict:
+    """Algorithm 1 lines 16-21 on the flat rollout D: one shuffled pass of minibatches, not draws from U(D).
+    Departure: no gamma_t weight in the objective of line 20 (as PPO implementations generally). After each actor
+    step, one temperature step of SAC's loss (§4.4) on a fresh sample's entropy, not in Algorithm 1. Returns the last
+    minibatch's losses."""
+    actor, log_alpha = agent.actor, agent.log_alpha
+    perm = torch.randperm(len(advantages), device=advantages.device)
+    for start in range(0, len(advantages), args.minibatch_size):
+        idx = perm[start : start + args.minibatch_size]
+        mean, log_std = actor(D["obs"][idx])
+        newlogp = actor.log_prob(mean, log_std, D["u"][idx])
+        pg_loss, approx_kl, clipfrac = ppo_policy_loss(newlogp, D["logp"][idx], advantages[idx], args.clip_coef)
+        agent.actor_optimizer.zero_grad(set_to_none=True)
+        pg_loss.backward()
+        nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
+        agent.actor_optimizer.step()
+        with torch.no_grad():
+            u_fresh = mean + log_std.exp() * torch.randn_like(mean)
+            entropy = -actor.log_prob(mean, log_std, u_fresh).mean()
+        losses = {"policy_loss": pg_loss, "approx_kl": approx_kl, "clipfrac": clipfrac, "entropy": entropy}
+        if agent.alpha_optimizer is not None:
+            alpha_loss = log_alpha * (entropy - target_entropy)
+            agent.alpha_optimizer.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            agent.alpha_optimizer.step()
+            with torch.no_grad():
+                log_alpha.clamp_(min=math.log(args.alpha_min))
+            losses["alpha_loss"] = alpha_loss
+    return losses
+
+
 # ---------------------------------------------------------------- acting, collecting, evaluating
 def collect_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, device):
     """Algorithm 1 lines 3-9. Returns the on-policy batch D as [T, N, ...] tensors, the observation to continue
@@ -453,20 +550,17 @@ def collect_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, devic
     D = {
         "obs": np.zeros((steps_per_env, n, obs_dim), np.float32),
         "u": np.zeros((steps_per_env, n, act_dim), np.float32),
-        "logp": np.zeros((steps_per_env, n), np.float32),
         "rewards": np.zeros((steps_per_env, n), np.float32),
         "next_obs": np.zeros((steps_per_env, n, obs_dim), np.float32),
         "terminations": np.zeros((steps_per_env, n), np.float32),
         "dones": np.zeros((steps_per_env, n), np.float32),
     }
-    episodes = []
+    episodes, policy = [], NumpyActor(actor)
+    noise = torch.randn(steps_per_env, n, act_dim, device=device).cpu().numpy()  # torch's RNG, drawn up front
     for t in range(steps_per_env):
-        with torch.inference_mode():
-            u, logp = actor.sample(torch.as_tensor(next_obs, device=device))
-            action = actor.env_action(actor.squash(u)).cpu().numpy()
-        D["obs"][t] = next_obs
-        D["u"][t], D["logp"][t] = u.cpu().numpy(), logp.cpu().numpy()
-        next_obs, reward, terminated, truncated, infos = envs.step(action)
+        mean, log_std = policy(next_obs)
+        D["obs"][t], D["u"][t] = next_obs, mean + np.exp(log_std) * noise[t]  # u ~ N(mean, std)
+        next_obs, reward, terminated, truncated, infos = envs.step(policy.env_action(D["u"][t]))
         D["rewards"][t], D["terminations"][t], D["dones"][t] = reward, terminated, terminated | truncated
         D["next_obs"][t] = next_obs
         if "_final_obs" in infos:
@@ -475,7 +569,8 @@ def collect_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, devic
                 episode = infos["final_info"]["episode"]
                 episodes.append((float(episode["r"][i]), int(episode["l"][i]), (t + 1) * n))
     batch = {k: torch.as_tensor(v, device=device) for k, v in D.items()}
-    with torch.no_grad():
+    with torch.no_grad():  # log pi(x_t|s_t) of the stored u, by the torch actor the actor pass compares it with
+        batch["logp"] = actor.log_prob(*actor(batch["obs"]), batch["u"])
         batch["actions"] = actor.squash(batch["u"])
     return batch, next_obs, episodes
 
@@ -483,16 +578,14 @@ def collect_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, devic
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with training
 
 
-def evaluate(actor, eval_env, episodes: int, seed: int, device) -> list:
+def evaluate(actor, eval_env, episodes: int, seed: int) -> list:
     """Deterministic evaluation, action tanh(mean) rescaled; episode i starts from reset(seed=seed + 10000 + i)."""
-    returns = []
+    policy, returns = NumpyActor(actor), []
     for i in range(episodes):
         obs, _ = eval_env.reset(seed=seed + EVAL_SEED_OFFSET + i)
         done, total = False, 0.0
         while not done:
-            with torch.inference_mode():
-                mean, _ = actor(torch.as_tensor(obs, device=device).unsqueeze(0))
-                action = actor.env_action(actor.squash(mean))[0].cpu().numpy()
+            action = policy.env_action(policy(obs[None])[0])[0]
             obs, reward, terminated, truncated, _ = eval_env.step(action)
             total += float(reward)
             done = terminated or truncated
@@ -574,16 +667,7 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
             alpha = log_alpha.detach().exp()  # the temperature in effect: tuned, fixed, or 0 (--no-entropy)
             minibatches = critic_minibatches(len(buffer), args.minibatch_size, args.min_critic_minibatches, device)
             with run.timed("critic"):
-                for idx in minibatches:
-                    obs_b, act_b, rew_b, next_obs_b, term_b = buffer.get(idx)
-                    targets = critic_targets(
-                        critics, actor, next_obs_b, rew_b, term_b, args.gamma, alpha, args.min_target
-                    )
-                    q_values = critics(obs_b, act_b)
-                    qf_loss = F.mse_loss(q_values, targets, reduction="none").mean(1).sum()
-                    agent.critic_optimizer.zero_grad(set_to_none=True)
-                    qf_loss.backward()
-                    agent.critic_optimizer.step()
+                qf_loss, q_values = critic_pass(agent, buffer, minibatches, alpha, args)
 
             # ---- soft advantages on D (Algorithm 1 lines 17-19, eq. 5 and soft GAE) with the updated critics.
             # Departure: once per epoch, with the actor as the epoch starts, not inside the actor loop (as the
@@ -597,32 +681,10 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
                 gae_inputs = (q_taken, alpha_logp, D["rewards"], values, next_values, D["terminations"], D["dones"])
                 advantages = soft_gae(*gae_inputs, args.gamma, args.gae_lambda).reshape(-1)
 
-            # ---- actor pass over D (Algorithm 1 lines 16-21): one shuffled pass of minibatches, not draws from U(D).
-            # Departure: no gamma_t weight in the objective of line 20 (as PPO implementations generally). After each
-            # actor step, one temperature step of SAC's loss (§4.4) on a fresh sample's entropy, not in Algorithm 1
+            # ---- actor pass over D (Algorithm 1 lines 16-21) with the temperature's steps; actor_pass says where
+            # it departs from Algorithm 1
             with run.timed("actor"):
-                perm = torch.randperm(args.num_steps, device=device)
-                for start in range(0, args.num_steps, args.minibatch_size):
-                    idx = perm[start : start + args.minibatch_size]
-                    mean, log_std = actor(flat["obs"][idx])
-                    newlogp = actor.log_prob(mean, log_std, flat["u"][idx])
-                    pg_loss, approx_kl, clipfrac = ppo_policy_loss(
-                        newlogp, flat["logp"][idx], advantages[idx], args.clip_coef
-                    )
-                    agent.actor_optimizer.zero_grad(set_to_none=True)
-                    pg_loss.backward()
-                    nn.utils.clip_grad_norm_(actor.parameters(), args.max_grad_norm)
-                    agent.actor_optimizer.step()
-                    with torch.no_grad():
-                        u_fresh = mean + log_std.exp() * torch.randn_like(mean)
-                        entropy = -actor.log_prob(mean, log_std, u_fresh).mean()
-                    if agent.alpha_optimizer is not None:
-                        alpha_loss = log_alpha * (entropy - target_entropy)
-                        agent.alpha_optimizer.zero_grad(set_to_none=True)
-                        alpha_loss.backward()
-                        agent.alpha_optimizer.step()
-                        with torch.no_grad():
-                            log_alpha.clamp_(min=math.log(args.alpha_min))
+                actor_out = actor_pass(agent, flat, advantages, target_entropy, args)
 
         # ---- how well the critics fit D after the last critic pass: Q-bar(s_t, a_t) against the soft return
         # G_t = r_t - alpha log pi_t + gamma (1 - term_t) G_{t+1}, bootstrapped from V at cuts (soft GAE at lam = 1)
@@ -642,18 +704,14 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
                 "charts/buffer_size": len(buffer),
                 "losses/qf_loss": qf_loss.item() / args.num_critics,
                 "losses/qf_values": q_values.mean().item(),
-                "losses/policy_loss": pg_loss.item(),
-                "losses/approx_kl": approx_kl.item(),
-                "losses/clipfrac": clipfrac.item(),
-                "losses/entropy": entropy.item(),
+                **{f"losses/{k}": v.item() for k, v in actor_out.items()},  # policy_loss ... entropy, alpha_loss
                 "losses/alpha": log_alpha.exp().item(),
                 "losses/advantage_mean": advantages.mean().item(),
                 "losses/advantage_std": advantages.std().item(),
-                **({"losses/alpha_loss": alpha_loss.item()} if agent.alpha_optimizer is not None else {}),
                 "time/critic_step_ms": 1000 * run.timings["critic"] / critic_steps,
             }
         )
-        run.evaluate(lambda: evaluate(actor, eval_env, args.eval_episodes, args.seed, device))
+        run.evaluate(lambda: evaluate(actor, eval_env, args.eval_episodes, args.seed))
         run.end_iteration(next_obs)
 
     # -inf log alpha with --no-entropy: alpha = exp(log alpha) = 0
@@ -668,7 +726,7 @@ def main(argv=None):
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if args.eval_checkpoint:
         agent, saved = load_checkpoint(args.eval_checkpoint, device)
-        returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed, device)
+        returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed)
         print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
         return SimpleNamespace(eval_returns=returns, agent=agent)
     with stop_signals() as stop:

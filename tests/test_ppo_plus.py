@@ -218,6 +218,37 @@ def test_lambda_zero_is_eq5_on_fixed_critics():
     torch.testing.assert_close(adv, eq5)
 
 
+@pytest.mark.parametrize("bounded", [True, False])
+def test_the_numpy_actor_is_the_torch_actor(bounded):
+    """collect_rollout and evaluate act through NumpyActor: its mean, log-std and env action must be the torch
+    actor's to float tolerance, LayerNorm and the clamp of log-std included."""
+    torch.manual_seed(0)
+    actor = ppo.Actor(6, box([-2, -1, 0], [2, 1, 3]), 32, layer_norm=True, bounded=bounded)
+    with torch.no_grad():
+        actor.net[-1].weight.mul_(3000.0)  # means and log-stds well past the clamp, and tanh saturated
+        obs = torch.randn(64, 6)
+        mean, log_std = actor(obs)
+        u = mean + log_std.exp() * torch.randn_like(mean)
+        action = actor.env_action(actor.squash(u))
+    policy = ppo.NumpyActor(actor)
+    np_mean, np_log_std = policy(obs.numpy().astype(np.float64))  # env observations come as float64
+    assert np_mean.dtype == np.float32 and np_mean.shape == (64, 3)
+    # the last layer's weights x 3000 turn the hidden layers' float32 roundings (1e-7 of ~1) into ~1e-4
+    np.testing.assert_allclose(np_mean, mean.numpy(), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(np_log_std, log_std.numpy(), rtol=1e-5, atol=1e-3)
+    assert (np_log_std == ppo.LOG_STD_MAX).any() and (np_log_std == ppo.LOG_STD_MIN).any()
+    np.testing.assert_allclose(policy.env_action(u.numpy()), action.numpy(), rtol=1e-6, atol=1e-6)
+
+
+def test_the_sigmoid_tanh_is_tanh_to_float_tolerance_forward_and_backward():
+    x = torch.linspace(-20, 20, 400_001, dtype=torch.float64)
+    y = ppo.Tanh()(x.float().requires_grad_())
+    y.sum().backward()
+    assert (y.detach().double() - torch.tanh(x)).abs().max() < 2.5e-7
+    grad = torch.autograd.functional.jacobian(lambda v: ppo.Tanh()(v), x[::20_000].float()).diagonal()
+    torch.testing.assert_close(grad.double(), 1 - torch.tanh(x[::20_000]) ** 2, atol=5e-7, rtol=0)
+
+
 def test_critic_targets_are_per_critic_soft_targets_and_min_target_takes_the_min():
     actor, critics = tiny_nets()
     next_obs, rewards, terms = torch.randn(8, 3), torch.randn(8), torch.tensor([0.0, 1.0] * 4)
@@ -235,6 +266,64 @@ def test_critic_targets_are_per_critic_soft_targets_and_min_target_takes_the_min
     torch.testing.assert_close(minimum, rewards + 0.9 * (1 - terms) * (q.min(0).values - alpha * logp).expand(2, 8))
     assert not torch.allclose(independent[0], independent[1])  # two critics, two targets
     assert torch.equal(independent[:, 1::2], rewards[1::2].expand(2, 4))  # terminations do not bootstrap
+
+
+def reference_critic_pass(agent, buffer, minibatches, alpha, gamma):
+    """The critic pass before issue 26: per minibatch, five gathers, then the loss."""
+    losses = []
+    for idx in minibatches:
+        obs_b, act_b, rew_b, next_obs_b, term_b = buffer.get(idx)
+        with torch.no_grad():
+            u, logp = agent.actor.sample(next_obs_b)
+            targets = rew_b + gamma * (1.0 - term_b) * (agent.critics(next_obs_b, agent.actor.squash(u)) - alpha * logp)
+        loss = torch.nn.functional.mse_loss(agent.critics(obs_b, act_b), targets, reduction="none").mean(1).sum()
+        agent.critic_optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        agent.critic_optimizer.step()
+        losses.append(loss.detach())
+    return losses, [p.grad.clone() for p in agent.critics.parameters()]
+
+
+def test_the_critic_pass_matches_its_reference(monkeypatch):
+    """critic_pass gathers the whole pass at once, and the networks compute tanh as 2 sigmoid(2x) - 1 with the bias
+    inside the matmul: it must match the step-by-step pass on torch's tanh to float tolerance, in each step's loss,
+    the last gradients, the parameters and Adam's state after 5 steps."""
+    args = ppo.Args(hidden_size=32, minibatch_size=16, buffer_size=400)
+    obs_dim, act_dim = 5, 3
+    agents, buffers = [], []
+    for _ in range(2):
+        torch.manual_seed(0)
+        agents.append(ppo.build(args, obs_dim, box([-1] * act_dim, [1] * act_dim), "cpu"))
+        buffers.append(ppo.ReplayBuffer(400, obs_dim, act_dim, "cpu"))
+        torch.manual_seed(1)
+        buffers[-1].add(torch.randn(400, obs_dim), torch.rand(400, act_dim) * 2 - 1, torch.randn(400),
+                        torch.randn(400, obs_dim), (torch.rand(400) < 0.1).float())  # fmt: skip
+    for net in (agents[0].actor.net, agents[0].critics.net):  # the reference's layers: torch's tanh, matmul + bias
+        for i, layer in enumerate(net):
+            if isinstance(layer, ppo.Tanh):
+                net[i] = torch.nn.Tanh()
+            elif isinstance(layer, ppo.BatchedLinear):
+                layer.forward = lambda x, layer=layer: torch.matmul(x, layer.weight) + layer.bias
+    minibatches = ppo.critic_minibatches(400, 16, 5, "cpu")[:5]
+    alpha = torch.tensor(0.3)
+    torch.manual_seed(2)
+    ref_losses, ref_grads = reference_critic_pass(agents[0], buffers[0], minibatches, alpha, args.gamma)
+    torch.manual_seed(2)
+    losses, critic_loss = [], ppo.critic_loss
+
+    def recorded(*a):
+        out = critic_loss(*a)
+        losses.append(out[0].detach())
+        return out
+
+    monkeypatch.setattr(ppo, "critic_loss", recorded)
+    ppo.critic_pass(agents[1], buffers[1], minibatches, alpha, args)
+    torch.testing.assert_close(torch.stack(losses), torch.stack(ref_losses))
+    torch.testing.assert_close([p.grad for p in agents[1].critics.parameters()], ref_grads)
+    torch.testing.assert_close(list(agents[1].critics.parameters()), list(agents[0].critics.parameters()))
+    adam = [agent.critic_optimizer.state_dict()["state"] for agent in agents]
+    torch.testing.assert_close(adam[1], adam[0])
+    assert len(adam[0]) == len(list(agents[0].critics.parameters())) and float(adam[0][0]["step"]) == 5
 
 
 def test_explained_variance_on_a_hand_made_batch():
@@ -302,7 +391,9 @@ def test_explained_variance_is_logged_and_rises_as_the_critics_fit(in_tmp):
     )
     ev = [v for _, v in read_scalars(out.run_dir)["losses/explained_variance"]]
     assert len(ev) == 5 and all(v <= 1.0 for v in ev)
-    assert max(ev[2:]) > 0.5 and max(ev[2:]) > ev[0]
+    # seeds 1-4 of this run: max(ev[2:]) 0.39-0.71 and ev[0] -0.72-0.17 (before issue 26 reordered the draws:
+    # 0.30-0.56 and -0.31-0.19); the critics of the first update explain next to nothing
+    assert max(ev[2:]) > 0.3 and max(ev[2:]) > ev[0] + 0.2
 
 
 def test_replay_buffer_is_fifo():
