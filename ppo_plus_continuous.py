@@ -202,7 +202,7 @@ class BatchedLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(n, 1, fan_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # the bias added inside the matmul (speed: 6% of a layer's matmul+add at [2, 250, 256] on CPU)
+        # the bias added inside the matmul (speed: 7% of a layer's matmul+add at [2, 250, 256] on CPU)
         return torch.baddbmm(self.bias, x.expand(len(self.weight), *x.shape[-2:]), self.weight)
 
 

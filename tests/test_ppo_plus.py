@@ -242,9 +242,8 @@ def test_the_numpy_actor_is_the_torch_actor(bounded):
 
 def test_the_sigmoid_tanh_is_tanh_to_float_tolerance_forward_and_backward():
     x = torch.linspace(-20, 20, 400_001, dtype=torch.float64)
-    y = ppo.Tanh()(x.float().requires_grad_())
-    y.sum().backward()
-    assert (y.detach().double() - torch.tanh(x)).abs().max() < 2.5e-7
+    y = ppo.Tanh()(x.float())
+    assert (y.double() - torch.tanh(x)).abs().max() < 2.5e-7
     grad = torch.autograd.functional.jacobian(lambda v: ppo.Tanh()(v), x[::20_000].float()).diagonal()
     torch.testing.assert_close(grad.double(), 1 - torch.tanh(x[::20_000]) ** 2, atol=5e-7, rtol=0)
 
