@@ -706,10 +706,10 @@ class Run:
         if args.track:
             import wandb
 
-            # the event files' root, named: given sync_tensorboard alone, wandb waits 10 s to infer it, and on a busy
-            # machine CI's tiny tracked runs then reached wandb.finish() with none of their scalars in wandb's log
-            if not wandb.patched["tensorboard"]:
-                wandb.tensorboard.patch(root_logdir="runs")
+            # the event files' root is the run's folder, so wandb's keys are the tags (charts/SPS, not
+            # {run name}/charts/SPS), and wandb does not wait 10 s to infer it. Patched anew for each run of a process.
+            wandb.tensorboard.unpatch()
+            wandb.tensorboard.patch(root_logdir=self.dir)
             self.wandb_id = wandb.init(
                 project=args.wandb_project_name,
                 entity=args.wandb_entity,

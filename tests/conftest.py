@@ -216,12 +216,37 @@ def assert_one_video_per_evaluation(run, folder, *flags) -> None:
     assert len(videos) == 2 and all(v.stat().st_size > 1000 for v in videos)
 
 
-def offline_wandb_log(run, folder, *flags) -> bytes:
-    """The bytes of the one offline wandb run that run("--track", *flags) writes under folder/wandb."""
-    run("--track", *flags)
-    (wandb_run,) = (folder / "wandb").glob("offline-run-*")
-    (log,) = wandb_run.glob("*.wandb")
-    return log.read_bytes()
+def wandb_log_records(path):
+    """The records of a wandb transaction log (`*.wandb`): a 7-byte header, then LevelDB's log format, 32 KiB
+    blocks of chunks, each a 4-byte CRC, a 2-byte length, a type (1 whole record, 2 first, 3 middle, 4 last)."""
+    from wandb.proto import wandb_internal_pb2
+
+    data, pos, record = Path(path).read_bytes(), 7, b""
+    assert data[:4] == b":W&B", f"{path} is not a wandb log"
+    while pos + 7 <= len(data):
+        if -pos % 32768 < 7:  # a block's tail too short for a chunk header is padding
+            pos += -pos % 32768
+            continue
+        length, kind = int.from_bytes(data[pos + 4 : pos + 6], "little"), data[pos + 6]
+        record += data[pos + 7 : pos + 7 + length]
+        pos += 7 + length
+        if kind in (1, 4):
+            yield wandb_internal_pb2.Record.FromString(record)
+            record = b""
+
+
+def assert_wandb_logs_the_tensorboard_scalars(run, folder, *flags) -> None:
+    """run("--track", *flags) writes one offline wandb run whose history keys include every tensorboard tag of the
+    run, under the same name (charts/SPS, not {run_name}/charts/SPS)."""
+    out = run("--track", *flags)
+    # wandb.finish() asks wandb's service to close the run without waiting, and the log's last block is written
+    # when it closes; teardown waits for the service to exit
+    sys.modules["wandb"].teardown()
+    (log,) = (folder / "wandb").glob("offline-run-*/*.wandb")
+    history = [r.history for r in wandb_log_records(log) if r.WhichOneof("record_type") == "history"]
+    keys = {item.key or "/".join(item.nested_key) for h in history for item in h.item}
+    tags = set(read_scalars(out.run_dir))
+    assert tags and tags <= keys, f"tensorboard tags missing from wandb: {sorted(tags - keys)[:5]}"
 
 
 class Recorder(gym.Wrapper):

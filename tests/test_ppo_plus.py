@@ -12,9 +12,9 @@ from conftest import (
     assert_one_error_line,
     assert_one_video_per_evaluation,
     assert_same_seed_gives_identical_metrics,
+    assert_wandb_logs_the_tensorboard_scalars,
     count_real_env_steps,
     gae_case,
-    offline_wandb_log,
     read_scalars,
     reference_gae,
     scale_advantages,
@@ -581,5 +581,4 @@ def test_capture_video_writes_one_mp4_per_evaluation(in_tmp):
 
 
 def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
-    log = offline_wandb_log(run, in_tmp)
-    assert b"eval/episodic_return" in log and b"losses/alpha" in log
+    assert_wandb_logs_the_tensorboard_scalars(run, in_tmp)

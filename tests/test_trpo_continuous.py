@@ -21,9 +21,9 @@ from conftest import (
     assert_one_video_per_evaluation,
     assert_out_of_bounds_scalars_are_the_rollouts,
     assert_same_seed_gives_identical_metrics,
+    assert_wandb_logs_the_tensorboard_scalars,
     count_real_env_steps,
     gae_case,
-    offline_wandb_log,
     read_scalars,
     reference_gae,
     scale_advantages,
@@ -582,8 +582,7 @@ def test_capture_video_writes_one_mp4_per_evaluation(in_tmp):
 
 
 def test_track_writes_an_offline_wandb_run_with_the_scalars(in_tmp):
-    log = offline_wandb_log(run, in_tmp)
-    assert b"eval/episodic_return" in log and b"losses/surrogate_improvement" in log
+    assert_wandb_logs_the_tensorboard_scalars(run, in_tmp)
 
 
 # ---------------------------------------------------------------- 9. checkpoints: what is TRPO's own
