@@ -41,6 +41,8 @@ class Args:
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
     """if toggled, cuda will be used when it is available"""
+    compile: bool = False
+    """torch.compile the critic loss and the soft values: faster updates after ~20 s of compiling at each start"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases"""
     wandb_project_name: str = "ppo-plus"
@@ -366,15 +368,16 @@ def critic_loss(critics, actor, minibatch, gamma: float, alpha, min_target: bool
     return F.mse_loss(q_values, targets, reduction="none").mean(1).sum(), q_values
 
 
-def soft_values(critics, actor, obs, alpha, num_samples: int, chunk: int = 500) -> torch.Tensor:
-    """Baseline of eq. 5: V(s) = mean over num_samples a' ~ pi(.|s) of mean_i Q_i(s, a') - alpha log pi(a'|s).
-    Runs over `chunk` states at a time (along obs's first dim): measured 3x faster on CPU than one pass."""
-    values = []
-    for part in obs.split(chunk):
-        u, logp = actor.sample(part, num_samples)
-        q = critics(part.expand(num_samples, *part.shape), actor.squash(u)).mean(0)
-        values.append((q - alpha * logp).mean(0))
-    return torch.cat(values)
+def soft_value(critics, actor, obs, alpha, num_samples: int) -> torch.Tensor:
+    """Baseline of eq. 5: V(s) = mean over num_samples a' ~ pi(.|s) of mean_i Q_i(s, a') - alpha log pi(a'|s)."""
+    u, logp = actor.sample(obs, num_samples)
+    q = critics(obs.expand(num_samples, *obs.shape), actor.squash(u)).mean(0)
+    return (q - alpha * logp).mean(0)
+
+
+def soft_values(critics, actor, obs, alpha, num_samples: int, chunk: int = 500, value_fn=soft_value) -> torch.Tensor:
+    """soft_value over `chunk` states at a time (along obs's first dim): measured 3x faster on CPU than one pass."""
+    return torch.cat([value_fn(critics, actor, part, alpha, num_samples) for part in obs.split(chunk)])
 
 
 def bootstrap_values(value_fn, obs, next_obs, terminations, dones):
@@ -502,7 +505,7 @@ def critic_pass(agent, buffer, minibatches, alpha, args) -> tuple:
     batch = buffer.get(minibatches)  # speed: one gather per field for the pass, [n, minibatch, ...], not n per field
     for k in range(len(minibatches)):
         minibatch = tuple(field[k] for field in batch)
-        qf_loss, q_values = critic_loss(agent.critics, agent.actor, minibatch, args.gamma, alpha, args.min_target)
+        qf_loss, q_values = agent.critic_loss(agent.critics, agent.actor, minibatch, args.gamma, alpha, args.min_target)
         agent.critic_optimizer.zero_grad(set_to_none=True)
         qf_loss.backward()
         agent.critic_optimizer.step()
@@ -600,8 +603,27 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
     return gym.wrappers.RecordVideo(env, f"videos/{run_name}", episode_trigger=lambda k: k % args.eval_episodes == 0)
 
 
+def compiled(fns: tuple, device) -> tuple:
+    """--compile: each of fns through torch.compile, whose inductor fuses the elementwise work between the matmuls
+    (LayerNorm, tanh, the targets, the loss and their backward) into a few loops. Speed on CPU at one thread
+    (docs/results.md, "PPO+ speed"): Hopper-v5 critic step 1.2x, soft values 2x, after about 20 s of compiling at
+    each start. fallback_random keeps torch's own random draws, so a compiled run departs from an eager one by
+    rounding only. CPU inductor needs a C++ compiler: without one, fns stay eager, with one warning line."""
+    from torch._inductor import config, cpp_builder
+
+    if torch.device(device).type == "cpu":
+        try:
+            cpp_builder.get_cpp_compiler()
+        except Exception as e:
+            print(f"warning: --compile runs eager: {e}", file=sys.stderr)
+            return fns
+    config.fallback_random = True
+    return tuple(torch.compile(fn) for fn in fns)
+
+
 def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> SimpleNamespace:
-    """The actor, the critics and the temperature of a run with these args, each with its Adam optimiser (Table 2)."""
+    """The actor, the critics and the temperature of a run with these args, each with its Adam optimiser (Table 2),
+    and the critic loss and soft value the update runs (compiled with --compile)."""
     act_dim = int(np.prod(action_space.shape))
     actor = Actor(obs_dim, action_space, args.hidden_size, args.layer_norm, args.bounded_actions).to(device)
     critics = Critics(obs_dim, act_dim, args.num_critics, args.hidden_size, args.layer_norm).to(device)
@@ -611,6 +633,8 @@ def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> Sim
     tuned = args.entropy and args.alpha is None
     alpha = 1.0 if tuned else args.alpha if args.entropy else 0.0
     log_alpha = torch.tensor(math.log(alpha) if alpha > 0 else -math.inf, device=device, requires_grad=tuned)
+    fns = (critic_loss, soft_value)
+    agent_critic_loss, agent_soft_value = compiled(fns, device) if args.compile else fns
     return SimpleNamespace(
         actor=actor,
         critics=critics,
@@ -618,6 +642,8 @@ def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> Sim
         actor_optimizer=optim.Adam(actor.parameters(), lr=args.learning_rate, betas=(0.9, 0.999), **fused),
         critic_optimizer=optim.Adam(critics.parameters(), lr=args.learning_rate, betas=(0.9, 0.999), **fused),
         alpha_optimizer=optim.Adam([log_alpha], lr=args.learning_rate) if tuned else None,  # None: not tuned
+        critic_loss=agent_critic_loss,
+        soft_value=agent_soft_value,
     )
 
 
@@ -674,7 +700,8 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
             # authors' code). The soft reward's alpha log pi(a_t|s_t) is the behaviour policy's, stored at collection
             # (as the authors do): the surrogate (eq. 3) estimates the advantage of the policy that collected D
             with run.timed("advantage"), torch.no_grad():
-                soft_v = partial(soft_values, critics, actor, alpha=alpha, num_samples=args.num_action_samples)
+                n = args.num_action_samples
+                soft_v = partial(soft_values, critics, actor, alpha=alpha, num_samples=n, value_fn=agent.soft_value)
                 values, next_values = bootstrap_values(soft_v, D["obs"], D["next_obs"], D["terminations"], D["dones"])
                 alpha_logp = alpha * D["logp"]
                 q_taken = critics(D["obs"], D["actions"]).mean(0)

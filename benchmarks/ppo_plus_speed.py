@@ -15,15 +15,17 @@ actor pass (the advantages' other work, Q(s_t, a_t) and the GAE recursion, is le
     python benchmarks/ppo_plus_speed.py                          # Hopper-v5 and Ant-v5, one thread
     python benchmarks/ppo_plus_speed.py --envs Ant-v5 --profile  # and the op table of each phase
     python benchmarks/ppo_plus_speed.py --cuda                   # on the GPU (a matmul floor from CUDA's timings)
+    python benchmarks/ppo_plus_speed.py --compile                # the current code with ppo_plus's --compile
 """
 
 import os
 import statistics
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
-from typing import Callable, List
+from typing import Callable, Tuple
 
 os.environ.setdefault("MKL_CBWR", "AUTO")  # as ppo_plus_continuous.py sets it, before torch loads MKL
 import numpy as np  # noqa: E402
@@ -38,13 +40,13 @@ import ppo_plus_continuous as ppo  # noqa: E402
 
 @dataclass
 class BenchArgs:
-    envs: List[str] = ("Hopper-v5", "Ant-v5")
+    envs: Tuple[str, ...] = ("Hopper-v5", "Ant-v5")
     """the envs whose observation and action shapes the phases use (the rollout steps the env itself)"""
     threads: int = 1
     """torch CPU threads"""
     repeats: int = 3
     """timed runs of each phase and variant, interleaved A B B A ...; the median is printed"""
-    phases: List[str] = ("critic", "advantage", "actor", "rollout")
+    phases: Tuple[str, ...] = ("critic", "advantage", "actor", "rollout")
     """the phases to time (the update row needs all four)"""
     rollout_steps: int = 1000
     """env steps of the rollout phase"""
@@ -52,6 +54,8 @@ class BenchArgs:
     """print torch.profiler's op table (self time) of each phase and variant"""
     cuda: bool = False
     """run on the GPU"""
+    compile: bool = False
+    """the current code with --compile (its compile time is printed apart; the reference stays eager)"""
     seed: int = 1
     """seed of the random data and of both variants"""
 
@@ -158,11 +162,12 @@ def reference_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, dev
 # ---------------------------------------------------------------- the phases, each as (reference, current)
 def phases(env_id: str, bench: BenchArgs, device) -> dict:
     """name -> (work done per call, {variant: a callable doing one call of the phase})."""
-    args = ppo.Args(env_id=env_id)
+    args = ppo.Args(env_id=env_id, compile=bench.compile)
     envs = ppo.make_vector_env(env_id, 1)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     torch.manual_seed(bench.seed)
-    agents = {v: ppo.build(args, obs_dim, envs.single_action_space, device) for v in ("reference", "current")}
+    variant_args = {"reference": replace(args, compile=False), "current": args}
+    agents = {v: ppo.build(a, obs_dim, envs.single_action_space, device) for v, a in variant_args.items()}
     agents["current"].actor.load_state_dict(agents["reference"].actor.state_dict())
     agents["current"].critics.load_state_dict(agents["reference"].critics.state_dict())
     as_reference(agents["reference"])
@@ -187,7 +192,9 @@ def phases(env_id: str, bench: BenchArgs, device) -> dict:
     obs0 = {v: envs.reset(seed=bench.seed)[0] for v in ("reference", "current")}
 
     def advantage(variant):
-        fn = reference_soft_values if variant == "reference" else ppo.soft_values
+        fn = reference_soft_values
+        if variant == "current":
+            fn = partial(ppo.soft_values, value_fn=agents[variant].soft_value)
 
         def soft_v(obs):
             return fn(agents[variant].critics, agents[variant].actor, obs, alpha, args.num_action_samples)
@@ -289,7 +296,9 @@ def main():
             times = {v: [] for v in variants}
             for r in range(bench.repeats):
                 for v in variants if r % 2 == 0 else reversed(list(variants)):
-                    variants[v]()  # untimed: warm caches, allocator and any lazy set-up
+                    first = timed(variants[v], bench.cuda)  # untimed: warm caches, allocator and any lazy set-up
+                    if r == 0 and v == "current" and bench.compile and name in ("critic", "advantage"):
+                        print(f"# {env_id} {name}: first call, compile included, {first:.1f} s", flush=True)
                     times[v].append(timed(variants[v], bench.cuda) / per)
             floor = {}
             for v in variants:

@@ -3,6 +3,7 @@ transitions, truncation bootstraps), every ablation flag, runs on MuJoCo and DM-
 determinism, bad input and save/load. Numbers in comments say why a threshold is where it is."""
 
 import math
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -283,20 +284,22 @@ def reference_critic_pass(agent, buffer, minibatches, alpha, gamma):
     return losses, [p.grad.clone() for p in agent.critics.parameters()]
 
 
-def test_the_critic_pass_matches_its_reference(monkeypatch):
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compile"])
+def test_the_critic_pass_matches_its_reference(compiled):
     """critic_pass gathers the whole pass at once, and the networks compute tanh as 2 sigmoid(2x) - 1 with the bias
-    inside the matmul: it must match the step-by-step pass on torch's tanh to float tolerance, in each step's loss,
-    the last gradients, the parameters and Adam's state after 5 steps."""
+    inside the matmul; --compile fuses the loss and its backward. Each must match the step-by-step pass on torch's
+    tanh to float tolerance, in each step's loss, the last gradients, the parameters and Adam's state after 5 steps."""
     args = ppo.Args(hidden_size=32, minibatch_size=16, buffer_size=400)
     obs_dim, act_dim = 5, 3
     agents, buffers = [], []
-    for _ in range(2):
+    for variant in (args, replace(args, compile=compiled)):
         torch.manual_seed(0)
-        agents.append(ppo.build(args, obs_dim, box([-1] * act_dim, [1] * act_dim), "cpu"))
+        agents.append(ppo.build(variant, obs_dim, box([-1] * act_dim, [1] * act_dim), "cpu"))
         buffers.append(ppo.ReplayBuffer(400, obs_dim, act_dim, "cpu"))
         torch.manual_seed(1)
         buffers[-1].add(torch.randn(400, obs_dim), torch.rand(400, act_dim) * 2 - 1, torch.randn(400),
                         torch.randn(400, obs_dim), (torch.rand(400) < 0.1).float())  # fmt: skip
+    assert (agents[1].critic_loss is ppo.critic_loss) is not compiled
     for net in (agents[0].actor.net, agents[0].critics.net):  # the reference's layers: torch's tanh, matmul + bias
         for i, layer in enumerate(net):
             if isinstance(layer, ppo.Tanh):
@@ -308,14 +311,14 @@ def test_the_critic_pass_matches_its_reference(monkeypatch):
     torch.manual_seed(2)
     ref_losses, ref_grads = reference_critic_pass(agents[0], buffers[0], minibatches, alpha, args.gamma)
     torch.manual_seed(2)
-    losses, critic_loss = [], ppo.critic_loss
+    losses, critic_loss = [], agents[1].critic_loss
 
     def recorded(*a):
         out = critic_loss(*a)
         losses.append(out[0].detach())
         return out
 
-    monkeypatch.setattr(ppo, "critic_loss", recorded)
+    agents[1].critic_loss = recorded
     ppo.critic_pass(agents[1], buffers[1], minibatches, alpha, args)
     torch.testing.assert_close(torch.stack(losses), torch.stack(ref_losses))
     torch.testing.assert_close([p.grad for p in agents[1].critics.parameters()], ref_grads)
@@ -323,6 +326,32 @@ def test_the_critic_pass_matches_its_reference(monkeypatch):
     adam = [agent.critic_optimizer.state_dict()["state"] for agent in agents]
     torch.testing.assert_close(adam[1], adam[0])
     assert len(adam[0]) == len(list(agents[0].critics.parameters())) and float(adam[0][0]["step"]) == 5
+
+
+def test_compile_gives_the_eager_soft_values():
+    """The compiled soft value draws torch's own actions (fallback_random): the same values as eager to float
+    tolerance, over a rollout's [T, N] states in chunks and over the 2-D batch of states where the rollout is cut."""
+    agent = ppo.build(ppo.Args(hidden_size=32, compile=True), 5, box([-1] * 3, [1] * 3), "cpu")
+    assert agent.soft_value is not ppo.soft_value
+    alpha = torch.tensor(0.3)
+    for obs in (torch.randn(12, 2, 5), torch.randn(3, 5)):
+        values = []
+        for value_fn in (ppo.soft_value, agent.soft_value):
+            torch.manual_seed(1)
+            with torch.no_grad():
+                values.append(ppo.soft_values(agent.critics, agent.actor, obs, alpha, 10, chunk=5, value_fn=value_fn))
+        assert values[0].shape == obs.shape[:-1]
+        torch.testing.assert_close(values[1], values[0])
+
+
+def test_compile_without_a_cpp_compiler_warns_once_and_runs_eager(monkeypatch, capsys):
+    from torch._inductor import config
+
+    monkeypatch.setattr(config.cpp, "cxx", ("no-such-compiler++",))
+    agent = ppo.build(ppo.Args(hidden_size=8, compile=True), 5, box([-1] * 3, [1] * 3), "cpu")
+    assert agent.critic_loss is ppo.critic_loss and agent.soft_value is ppo.soft_value
+    err = capsys.readouterr().err
+    assert err.startswith("warning: --compile runs eager: ") and "no-such-compiler++" in err and err.count("\n") == 1
 
 
 def test_explained_variance_on_a_hand_made_batch():
