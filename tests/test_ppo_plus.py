@@ -284,7 +284,19 @@ def reference_critic_pass(agent, buffer, minibatches, alpha, gamma):
     return losses, [p.grad.clone() for p in agent.critics.parameters()]
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compile"])
+def has_cpp_compiler() -> bool:
+    from torch._inductor import cpp_builder
+
+    try:
+        return bool(cpp_builder.get_cpp_compiler())
+    except Exception:
+        return False
+
+
+needs_cpp = pytest.mark.skipif(not has_cpp_compiler(), reason="--compile on CPU needs a C++ compiler (g++)")
+
+
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=needs_cpp)], ids=["eager", "compile"])
 def test_the_critic_pass_matches_its_reference(compiled):
     """critic_pass gathers the whole pass at once, and the networks compute tanh as 2 sigmoid(2x) - 1 with the bias
     inside the matmul; --compile fuses the loss and its backward. Each must match the step-by-step pass on torch's
@@ -328,6 +340,7 @@ def test_the_critic_pass_matches_its_reference(compiled):
     assert len(adam[0]) == len(list(agents[0].critics.parameters())) and float(adam[0][0]["step"]) == 5
 
 
+@needs_cpp
 def test_compile_gives_the_eager_soft_values():
     """The compiled soft value draws torch's own actions (fallback_random): the same values as eager to float
     tolerance, over a rollout's [T, N] states in chunks and over the 2-D batch of states where the rollout is cut."""
