@@ -343,7 +343,8 @@ def test_the_critic_pass_matches_its_reference(compiled):
 @needs_cpp
 def test_compile_gives_the_eager_soft_values():
     """The compiled soft value draws torch's own actions (fallback_random): the same values as eager to float
-    tolerance, over a rollout's [T, N] states in chunks and over the 2-D batch of states where the rollout is cut."""
+    tolerance, over a rollout's [T, N] states in two chunks of 6 (one graph) and over the 2-D batch of states where
+    the rollout is cut (a second)."""
     agent = ppo.build(ppo.Args(hidden_size=32, compile=True), 5, box([-1] * 3, [1] * 3), "cpu")
     assert agent.soft_value is not ppo.soft_value
     alpha = torch.tensor(0.3)
@@ -352,7 +353,7 @@ def test_compile_gives_the_eager_soft_values():
         for value_fn in (ppo.soft_value, agent.soft_value):
             torch.manual_seed(1)
             with torch.no_grad():
-                values.append(ppo.soft_values(agent.critics, agent.actor, obs, alpha, 10, chunk=5, value_fn=value_fn))
+                values.append(ppo.soft_values(agent.critics, agent.actor, obs, alpha, 10, chunk=6, value_fn=value_fn))
         assert values[0].shape == obs.shape[:-1]
         torch.testing.assert_close(values[1], values[0])
 
