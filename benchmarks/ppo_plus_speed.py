@@ -296,7 +296,7 @@ def main():
             times = {v: [] for v in variants}
             for r in range(bench.repeats):
                 for v in variants if r % 2 == 0 else reversed(list(variants)):
-                    first = timed(variants[v], bench.cuda)  # untimed: warm caches, allocator and any lazy set-up
+                    first = timed(variants[v], bench.cuda)  # not counted: warms caches, allocator and any lazy set-up
                     if r == 0 and v == "current" and bench.compile and name in ("critic", "advantage"):
                         print(f"# {env_id} {name}: first call, compile included, {first:.1f} s", flush=True)
                     times[v].append(timed(variants[v], bench.cuda) / per)
