@@ -204,8 +204,13 @@ class BatchedLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(n, 1, fan_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.expand(len(self.weight), *x.shape[-2:])
+        if self.weight.shape[-1] == 1:
+            # speed: a critic's output layer as one addmm per network, as CPU bmm is slow with one output column
+            # ([2, 250, 256] x [2, 256, 1]: 181 against 38 us; [2, 5000, 256], the soft values': 3.6 against 0.48 ms)
+            return torch.stack([torch.addmm(b, xi, w) for xi, w, b in zip(x, self.weight, self.bias)])
         # the bias added inside the matmul (speed: 7% of a layer's matmul+add at [2, 250, 256] on CPU)
-        return torch.baddbmm(self.bias, x.expand(len(self.weight), *x.shape[-2:]), self.weight)
+        return torch.baddbmm(self.bias, x, self.weight)
 
 
 class BatchedLayerNorm(nn.Module):
@@ -226,6 +231,11 @@ class Tanh(nn.Module):
     256]), and forward and backward 1.1x; the soft values and the critics' targets only run forward."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.compiler.is_compiling():
+            # --compile: torch.tanh, which compiled() has inductor write as this same 2 / (1 + exp(-2x)) - 1, keeps
+            # tanh's backward, 1 - y^2 from the saved output; the sigmoid form's makes inductor recompute exp in the
+            # backward (speed: a Hopper critic step 1.07x)
+            return torch.tanh(x)
         return torch.sigmoid(2.0 * x) * 2.0 - 1.0
 
 
@@ -619,6 +629,7 @@ def compiled(fns: tuple, device) -> tuple:
             print(f"warning: --compile runs eager: {e}", file=sys.stderr)
             return fns
     config.fallback_random = True
+    config.cpp.use_decompose_tanh = True  # tanh as Tanh's 2 / (1 + exp(-2x)) - 1, not Sleef's 1-ulp one
     return tuple(torch.compile(fn) for fn in fns)
 
 

@@ -249,6 +249,21 @@ def test_the_sigmoid_tanh_is_tanh_to_float_tolerance_forward_and_backward():
     torch.testing.assert_close(grad.double(), 1 - torch.tanh(x[::20_000]) ** 2, atol=5e-7, rtol=0)
 
 
+@pytest.mark.parametrize("fan_out", [1, 6])
+def test_a_batched_linear_layer_is_each_networks_own_layer(fan_out):
+    """baddbmm for fan_out > 1, one addmm per network for fan_out = 1 (the critics' output): both are x @ W_i + b_i,
+    shared input [B, in] or per-network input [n, B, in], to float tolerance."""
+    torch.manual_seed(0)
+    layer = ppo.BatchedLinear(3, 7, fan_out, std=1.0)
+    torch.nn.init.normal_(layer.bias)
+    shared, own = torch.randn(9, 7, dtype=torch.float64), torch.randn(3, 9, 7, dtype=torch.float64)
+    w, b = layer.weight.double(), layer.bias.double()
+    for x, expected in ((shared, shared @ w + b), (own, own @ w + b)):
+        out = layer(x.float())
+        assert out.shape == (3, 9, fan_out)
+        torch.testing.assert_close(out.double(), expected, atol=1e-5, rtol=1e-5)
+
+
 def test_critic_targets_are_per_critic_soft_targets_and_min_target_takes_the_min():
     actor, critics = tiny_nets()
     next_obs, rewards, terms = torch.randn(8, 3), torch.randn(8), torch.tensor([0.0, 1.0] * 4)
