@@ -616,10 +616,10 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
 def compiled(fns: tuple, device) -> tuple:
     """--compile: each of fns through torch.compile, whose inductor fuses the elementwise work between the matmuls
     (LayerNorm, tanh, the targets, the loss and their backward) into a few loops. Speed on CPU at one thread
-    (docs/results.md, "PPO+ speed with --compile"): a Hopper-v5 update 1.2x (critic step 1.27x, soft values 1.18x),
-    after about 23 s of compiling at each start. fallback_random keeps torch's own random draws, so a compiled run
-    departs from an eager one by rounding only. CPU inductor needs a C++ compiler: without one, fns stay eager,
-    with one warning line."""
+    (docs/results.md, "PPO+ speed: the output layer and --compile's tanh"): a Hopper-v5 update 1.2x (critic step
+    1.15x, soft values 1.28x), after about 23 s of compiling at each start. fallback_random keeps torch's own random
+    draws, so a compiled run departs from an eager one by rounding only. CPU inductor needs a C++ compiler: without
+    one, fns stay eager, with one warning line."""
     from torch._inductor import config, cpp_builder
 
     if torch.device(device).type == "cpu":
