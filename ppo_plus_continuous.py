@@ -205,9 +205,10 @@ class BatchedLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x.expand(len(self.weight), *x.shape[-2:])
-        if self.weight.shape[-1] == 1:
+        if self.weight.shape[-1] == 1 and x.device.type == "cpu":
             # speed: a critic's output layer as one addmm per network, as CPU bmm is slow with one output column
-            # ([2, 250, 256] x [2, 256, 1]: 181 against 38 us; [2, 5000, 256], the soft values': 3.6 against 0.48 ms)
+            # ([2, 250, 256] x [2, 256, 1]: 181 against 38 us; [2, 5000, 256], the soft values': 3.6 against 0.48 ms;
+            # an Ant critic step 1.07x, a Hopper one 0.99x, the soft values 1.04-1.07x)
             return torch.stack([torch.addmm(b, xi, w) for xi, w, b in zip(x, self.weight, self.bias)])
         # the bias added inside the matmul (speed: 7% of a layer's matmul+add at [2, 250, 256] on CPU)
         return torch.baddbmm(self.bias, x, self.weight)
@@ -232,9 +233,9 @@ class Tanh(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.compiler.is_compiling():
-            # --compile: torch.tanh, which compiled() has inductor write as this same 2 / (1 + exp(-2x)) - 1, keeps
-            # tanh's backward, 1 - y^2 from the saved output; the sigmoid form's makes inductor recompute exp in the
-            # backward (speed: a Hopper critic step 1.07x)
+            # --compile: torch.tanh, which compiled() has inductor write (on CPU, in its vectorised loops) as this same
+            # 2 / (1 + exp(-2x)) - 1, keeps tanh's backward, 1 - y^2 from the saved output; the sigmoid form's makes
+            # inductor recompute exp in the backward (speed: a Hopper critic step 1.07x)
             return torch.tanh(x)
         return torch.sigmoid(2.0 * x) * 2.0 - 1.0
 
@@ -616,11 +617,11 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
 def compiled(fns: tuple, device) -> tuple:
     """--compile: each of fns through torch.compile, whose inductor fuses the elementwise work between the matmuls
     (LayerNorm, tanh, the targets, the loss and their backward) into a few loops. Speed on CPU at one thread
-    (docs/results.md, "PPO+ speed: the output layer and --compile's tanh"): a Hopper-v5 update 1.2x (critic step
-    1.15x, soft values 1.28x), after about 23 s of compiling at each start. fallback_random keeps torch's own random
-    draws, so a compiled run departs from an eager one by rounding only. CPU inductor needs a C++ compiler: without
-    one, fns stay eager, with one warning line."""
-    from torch._inductor import config, cpp_builder
+    (docs/results.md, "PPO+ speed: the output layer and --compile's tanh"): a Hopper-v5 update 1.59x the code
+    before issue 26 in the same run (eager: 1.30x), after about 23 s of compiling at each start. fallback_random
+    keeps torch's own random draws, so a compiled run departs from an eager one by rounding only. CPU inductor needs
+    a C++ compiler: without one, fns stay eager, with one warning line."""
+    from torch._inductor import cpp_builder
 
     if torch.device(device).type == "cpu":
         try:
@@ -628,9 +629,9 @@ def compiled(fns: tuple, device) -> tuple:
         except Exception as e:
             print(f"warning: --compile runs eager: {e}", file=sys.stderr)
             return fns
-    config.fallback_random = True
-    config.cpp.use_decompose_tanh = True  # tanh as Tanh's 2 / (1 + exp(-2x)) - 1, not Sleef's 1-ulp one
-    return tuple(torch.compile(fn) for fn in fns)
+    # torch's own draws; tanh as Tanh's 2 / (1 + exp(-2x)) - 1, not Sleef's 1-ulp one. For these fns only.
+    options = {"fallback_random": True, "cpp.use_decompose_tanh": True}
+    return tuple(torch.compile(fn, options=options) for fn in fns)
 
 
 def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> SimpleNamespace:

@@ -250,18 +250,27 @@ def test_the_sigmoid_tanh_is_tanh_to_float_tolerance_forward_and_backward():
 
 
 @pytest.mark.parametrize("fan_out", [1, 6])
-def test_a_batched_linear_layer_is_each_networks_own_layer(fan_out):
+def test_a_batched_linear_layer_is_each_networks_own_layer(fan_out, monkeypatch):
     """baddbmm for fan_out > 1, one addmm per network for fan_out = 1 (the critics' output): both are x @ W_i + b_i,
-    shared input [B, in] or per-network input [n, B, in], to float tolerance."""
+    with shared input [B, in] or per-network input [n, B, in], to float tolerance, and so are their gradients."""
     torch.manual_seed(0)
     layer = ppo.BatchedLinear(3, 7, fan_out, std=1.0)
     torch.nn.init.normal_(layer.bias)
+    addmm_calls = []
+    monkeypatch.setattr(torch, "addmm", lambda *a: addmm_calls.append(1) or torch.ops.aten.addmm(*a))
     shared, own = torch.randn(9, 7, dtype=torch.float64), torch.randn(3, 9, 7, dtype=torch.float64)
-    w, b = layer.weight.double(), layer.bias.double()
-    for x, expected in ((shared, shared @ w + b), (own, own @ w + b)):
+    for x in (shared, own):
+        layer.zero_grad()
         out = layer(x.float())
         assert out.shape == (3, 9, fan_out)
+        w, b = layer.weight.detach().double().requires_grad_(), layer.bias.detach().double().requires_grad_()
+        expected = x @ w + b
         torch.testing.assert_close(out.double(), expected, atol=1e-5, rtol=1e-5)
+        out.pow(2).sum().backward()
+        expected.pow(2).sum().backward()
+        torch.testing.assert_close(layer.weight.grad.double(), w.grad, atol=1e-4, rtol=1e-5)
+        torch.testing.assert_close(layer.bias.grad.double(), b.grad, atol=1e-4, rtol=1e-5)
+    assert len(addmm_calls) == (6 if fan_out == 1 else 0)  # one per network and input on the one-column path
 
 
 def test_critic_targets_are_per_critic_soft_targets_and_min_target_takes_the_min():
