@@ -617,10 +617,10 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
 def compiled(fns: tuple, device) -> tuple:
     """--compile: each of fns through torch.compile, whose inductor fuses the elementwise work between the matmuls
     (LayerNorm, tanh, the targets, the loss and their backward) into a few loops. Speed on CPU at one thread
-    (docs/results.md, "PPO+ speed: the output layer and --compile's tanh"): a Hopper-v5 update 1.59x the code
-    before issue 26 in the same run (eager: 1.30x), after about 23 s of compiling at each start. fallback_random
-    keeps torch's own random draws, so a compiled run departs from an eager one by rounding only. CPU inductor needs
-    a C++ compiler: without one, fns stay eager, with one warning line."""
+    (docs/results.md, "PPO+ speed: the output layer and --compile's tanh"): a Hopper-v5 update 1.53-1.59x the code
+    before issue 26 in the same run (eager: 1.12-1.30x) on two 2-core VMs, after ~23 s of compiling at each start.
+    fallback_random keeps torch's own random draws, so a compiled run departs from an eager one by rounding only.
+    CPU inductor needs a C++ compiler: without one, fns stay eager, with one warning line."""
     from torch._inductor import cpp_builder
 
     if torch.device(device).type == "cpu":
