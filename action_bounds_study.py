@@ -1,8 +1,9 @@
 # Figure 2 of "Revisiting Proximal Policy Optimization" (§3.2): what clipping an unbounded Gaussian policy to its Box
 # does to the actions and to PPO's ratio. Panel a: the densities of N(0, σ = 0.5), of its clipped variant (with its
 # point masses at the bounds) and of its tanh-squashed version; panel c: the log ratios PPO uses, the environment
-# sees and a naive one, and KL(clip N2 ‖ clip N1), as the means move past the bound (closed forms, never sampled);
-# panel b (with --runs): out-of-bound actions over training from a benchmark.sh sweep. Usage: docs/action_bounds.md.
+# sees and a naive one, KL(clip N2 ‖ clip N1), the naive KL (a hypothesis for the paper's curve) and the tanh pair's
+# KL, as the means move past the bound (closed forms and quadrature, never sampled); panel b (with --runs):
+# out-of-bound actions over training from a benchmark.sh sweep. Usage: docs/action_bounds.md.
 import math
 import os
 import sys
@@ -19,6 +20,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import tyro  # noqa: E402
+from scipy import integrate  # noqa: E402
 from scipy.stats import norm  # noqa: E402
 
 FIGURE_NAME = "figure2_action_bounds.png"
@@ -28,7 +30,7 @@ FRACTION_TAG = "charts/out_of_bounds_fraction"
 ERROR_TAG = "charts/out_of_bounds_error"
 KINDS = ("ppo", "effective", "naive")
 KIND_LABELS = {
-    "ppo": "PPO's ratio π₂(u)/π₁(u) (unclipped)",
+    "ppo": "PPO's ratio π₂(u)/π₁(u) (unclipped; also the tanh pair's)",
     "effective": "effective ratio of a = clip(u)",
     "naive": "naive N₂(a)/N₁(a) at a = clip(u) (hypothesis)",
 }
@@ -233,10 +235,49 @@ def clipped_kl(mu_p: float, mu_q: float, sigma: float, low: float = LOW, high: f
     return float(inside + math.exp(lp_lo) * (lp_lo - lq_lo) + math.exp(lp_hi) * (lp_hi - lq_hi))
 
 
+def naive_kl(mu: float, sigma: float, delta: float, low: float = LOW, high: float = HIGH) -> float:
+    """The naive KL, −E_{u ~ N1}[log N2(a)/N1(a)] at a = clip(u, low, high): the Gaussian densities at the clipped
+    action used as if clip N1 and clip N2 had no point masses, i.e. the negated mean of naive_log_ratio, exactly
+    (log_ratio_moments). A hypothesis for the paper's "clipped KL" curve. It is no divergence: it can be negative
+    (where mass piles up at the lower bound) and it grows without limit as μ moves past the upper bound, where the
+    naive log ratio at a = high is (2δ(high − μ) − δ²)/(2σ²)."""
+    return -log_ratio_moments("naive", mu, sigma, delta, low, high)[0]
+
+
+def tanh_log_density(u, mu: float, sigma: float):
+    """log density of the action a = tanh(u) under tanh N(μ, σ²), at its pre-tanh sample u (tanh is one-to-one):
+    log φ(u; μ, σ) − log(1 − tanh² u), with the Jacobian in its stable form log(1 − tanh² u) = 2(log 2 − u −
+    softplus(−2u)), finite where tanh u rounds to ±1."""
+    u = np.asarray(u, dtype=np.float64)
+    log_phi = -0.5 * ((u - mu) / sigma) ** 2 - math.log(sigma) - 0.5 * math.log(2 * math.pi)
+    return log_phi - 2 * (math.log(2) - u - np.logaddexp(0.0, -2 * u))
+
+
+def tanh_log_ratio(u, mu: float, sigma: float, delta: float):
+    """The tanh pair's log ratio, log tanh N2(a)/tanh N1(a) at the executed action a = tanh(u), from
+    tanh_log_density: the Jacobians cancel, so it is PPO's log ratio at the pre-tanh sample u."""
+    return tanh_log_density(u, mu + delta, sigma) - tanh_log_density(u, mu, sigma)
+
+
+def tanh_kl(mu, sigma: float, delta: float):
+    """The tanh pair's KL as naive_kl is defined, −E_{u ~ N1}[log tanh N2(a)/tanh N1(a)] at a = tanh(u), i.e.
+    KL(tanh N1 ‖ tanh N2), by adaptive quadrature (scipy's quad_vec, at every μ of mu at once) of tanh_log_ratio
+    over z = (u − μ)/σ ~ N(0, 1) on |z| ≤ 12 (the rest weighs < 10⁻³²). tanh is one-to-one, so it equals
+    KL(N1 ‖ N2) = δ²/(2σ²) at every μ. A float for a scalar mu, else an array."""
+    mus = np.asarray(mu, dtype=np.float64)
+
+    def integrand(z):
+        return norm.pdf(z) * tanh_log_ratio(mus + sigma * z, mus, sigma, delta)
+
+    kl = -integrate.quad_vec(integrand, -12.0, 12.0, points=(0.0,), epsabs=1e-13, epsrel=1e-12, limit=200)[0]
+    return float(kl) if kl.ndim == 0 else kl
+
+
 def panel_c(mus, sigma: float, kl: float = 0.2, clip_coef: float = 0.2, low=LOW, high=HIGH) -> dict:
     """Every panel-c quantity at each old-policy mean μ in mus (N1 = N(μ, σ²), N2 = N(μ + δ, σ²), δ = shift_for_kl):
     per kind of log ratio its mean, std and 10 % / 90 % quantiles over u ~ N1; the naive log ratio at the upper
-    bound; P1(out of the Box); the decides-differently fraction; KL(clip N2 ‖ clip N1)."""
+    bound; P1(out of the Box); the decides-differently fraction; KL(clip N2 ‖ clip N1); the naive KL; the tanh
+    pair's KL."""
     mus = np.asarray(mus, dtype=np.float64)
     delta = shift_for_kl(sigma, kl)
     out = dict(mu=mus, delta=delta, sigma=sigma, kl=kl, clip_coef=clip_coef)
@@ -251,6 +292,8 @@ def panel_c(mus, sigma: float, kl: float = 0.2, clip_coef: float = 0.2, low=LOW,
     out["out_of_bounds"] = np.array([sum(clipped_masses(m, sigma, low, high)) for m in mus])
     out["decides_differently"] = np.array([decides_differently(m, sigma, delta, clip_coef, low, high) for m in mus])
     out["clipped_kl"] = np.array([clipped_kl(m + delta, m, sigma, low, high) for m in mus])
+    out["naive_kl"] = np.array([naive_kl(m, sigma, delta, low, high) for m in mus])
+    out["tanh_kl"] = tanh_kl(mus, sigma, delta)
     return out
 
 
@@ -374,25 +417,31 @@ def summary_markdown(c: dict, table_mus, bounds: dict | None = None) -> str:
         "",
         f"Panel c: N1 = N(μ, σ²) (old policy, samples u ~ N1), N2 = N(μ + δ, σ²), σ = {c['sigma']:g}, "
         f"δ = sqrt(2 · {c['kl']:g}) σ = {c['delta']:.4f}, KL(N2 ‖ N1) = {c['kl']:g}; PPO's clip ε = {eps:g}. "
-        "Exact (closed forms over u ~ N1). Log ratios as mean ± std; "
+        "Exact (closed forms over u ~ N1; the tanh KL by adaptive quadrature). Log ratios as mean ± std; "
         "'decides differently': share of samples whose PPO ratio and effective ratio fall on different sides of "
-        f"[{1 - eps:g}, {1 + eps:g}].",
+        f"[{1 - eps:g}, {1 + eps:g}]. 'naive KL': −E_N1[log N2(a)/N1(a)] at a = clip(u), the negated mean of the "
+        "log naive ratio (the Gaussian densities used as if the clipped policies had no point masses; a hypothesis "
+        "for the paper's curve). 'tanh KL': the same for the tanh-bounded pair, −E_N1[log of the tanh densities' "
+        "ratio at a = tanh(u)]; its log ratio is PPO's, at the pre-tanh sample u.",
         "",
-        "| μ | P1(u out of Box) | KL(clip N2 ‖ clip N1) | log PPO ratio | log effective ratio | log naive ratio "
-        "| naive log ratio at a = 1 | decides differently |",
-        "|---|---|---|---|---|---|---|---|",
+        "| μ | P1(u out of Box) | KL(clip N2 ‖ clip N1) | naive KL | tanh KL | log PPO ratio | log effective ratio "
+        "| log naive ratio | naive log ratio at a = 1 | decides differently |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k, mu in enumerate(at["mu"]):
         name = f"{mu:.4f} (−δ/2)" if k == 0 else f"{mu:g}"
         cells = [f"{at[f'{kind}_mean'][k]:+.4f} ± {at[f'{kind}_std'][k]:.4f}" for kind in KINDS]
         lines.append(
-            f"| {name} | {at['out_of_bounds'][k]:.4f} | {at['clipped_kl'][k]:.4f} | {' | '.join(cells)} "
+            f"| {name} | {at['out_of_bounds'][k]:.4f} | {at['clipped_kl'][k]:.4f} | {at['naive_kl'][k]:+.4f} "
+            f"| {at['tanh_kl'][k]:.4f} | {' | '.join(cells)} "
             f"| {at['naive_at_bound'][k]:+.4f} | {at['decides_differently'][k]:.4f} |"
         )
     lines += [
         "",
         f"KL(clip N2 ‖ clip N1) ≤ KL(N2 ‖ N1) = {c['kl']:g} at every μ (data-processing inequality); its maximum on "
-        f"the grid μ ∈ [{c['mu'][0]:g}, {c['mu'][-1]:g}] is {c['clipped_kl'].max():.4f}.",
+        f"the grid μ ∈ [{c['mu'][0]:g}, {c['mu'][-1]:g}] is {c['clipped_kl'].max():.4f}. On that grid the naive KL "
+        f"goes from {c['naive_kl'][0]:+.4f} to {c['naive_kl'][-1]:+.4f} (at μ = {c['mu'][-1]:g}), and the tanh KL "
+        f"stays within {np.abs(c['tanh_kl'] - c['kl']).max():.0e} of {c['kl']:g}.",
     ]
     if bounds:
         lines += [
@@ -465,7 +514,7 @@ def _draw_panel_b(axes, runs: dict):
 
 
 def _draw_panel_c(axes, c: dict):
-    ax, bottom = axes
+    ax, kls, shares = axes
     mu = c["mu"]
     styles = {"ppo": ("C0", "-"), "effective": ("C3", "-"), "naive": ("C4", "--")}
     for kind in KINDS:
@@ -483,37 +532,46 @@ def _draw_panel_c(axes, c: dict):
     low, high = ax.get_ylim()
     ax.set_ylim(low - 0.3 * (high - low), high)  # room for the legend
     ax.set_title(
-        f"(c) log ratios for N₁ = N(μ, σ²), N₂ = N(μ + δ, σ²), σ = {c['sigma']:g}, KL(N₂‖N₁) = {c['kl']:g}",
-        fontsize=10,
+        f"(c) log ratios, KLs: N₁ = N(μ, σ²), N₂ = N(μ + δ, σ²), σ = {c['sigma']:g}, KL(N₂‖N₁) = {c['kl']:g}",
+        fontsize=9.5,
     )
     ax.legend(fontsize=7, loc="lower left")
-    bottom.plot(mu, c["clipped_kl"], color="C3", lw=1.6, label="KL(clip N₂ ‖ clip N₁)")
-    bottom.axhline(c["kl"], color="C3", lw=0.8, ls=":", label=f"KL(N₂ ‖ N₁) = {c['kl']:g} (its upper bound)")
-    bottom.plot(mu, c["decides_differently"], color="C2", lw=1.4, label="PPO's clip decides differently (share)")
-    bottom.plot(mu, c["out_of_bounds"], color="gray", lw=1.0, ls="--", label="P₁(u outside the Box)")
-    bottom.set_xlabel("old policy's mean μ")
-    bottom.set_ylabel("KL (nats) / share of samples")
-    bottom.legend(fontsize=7, loc="upper left")
+    kls.plot(mu, c["naive_kl"], color="C4", ls="--", lw=1.8, label="naive KL −E₁[log N₂(a)/N₁(a)] (hypothesis)")
+    kls.plot(mu, c["tanh_kl"], color="C2", lw=4.0, alpha=0.5, label="tanh pair: KL(tanh N₁ ‖ tanh N₂)")
+    kls.plot(mu, c["clipped_kl"], color="C3", lw=1.6, label="KL(clip N₂ ‖ clip N₁)")
+    kls.axhline(c["kl"], color="black", lw=0.8, ls=":", label=f"KL(N₂ ‖ N₁) = {c['kl']:g} (bounds the clipped KL)")
+    kls.set_ylabel("KL (nats)")
+    kls.legend(fontsize=7, loc="upper left")
+    shares.plot(mu, c["decides_differently"], color="C5", lw=1.4, label="PPO's clip decides differently")
+    shares.plot(mu, c["out_of_bounds"], color="gray", lw=1.0, ls="--", label="P₁(u outside the Box)")
+    shares.set_ylim(-0.05, 1.05)
+    shares.set_xlabel("old policy's mean μ")
+    shares.set_ylabel("share of samples u ~ N₁")
+    shares.legend(fontsize=7, loc="upper left")
     for a in axes:
         a.axvline(HIGH, color="black", lw=1.0)
         a.grid(alpha=0.3)
+    for a in axes[:-1]:
+        a.tick_params(labelbottom=False)
     bound = dict(xycoords=("data", "axes fraction"), xytext=(3, -12), textcoords="offset points", fontsize=8)
     ax.annotate("bound a = 1", (HIGH, 1), **bound)
 
 
 def plot_figure2(c: dict, path: str, runs: dict | None = None):
     """Figure 2 style: (a) the densities, (b) with runs the out-of-bound fraction and error over training, (c) the
-    log ratios (mean ± std over u ~ N1) against μ and, below, the clipped KL and the decides-differently share.
-    Returns the (closed) figure."""
+    log ratios (mean ± std over u ~ N1) against μ, below them the clipped, naive and tanh KLs, and at the bottom
+    the decides-differently share and P1(out of the Box). Returns the (closed) figure."""
     columns = 3 if runs else 2
-    fig = plt.figure(figsize=(6.2 * columns, 7.0), layout="constrained")
-    grid = fig.add_gridspec(2, columns, height_ratios=(1.6, 1.0))
-    _draw_panel_a(fig.add_subplot(grid[:, 0]), c["sigma"])
+    fig = plt.figure(figsize=(6.2 * columns, 8.0), layout="constrained")
+    grid = fig.add_gridspec(1, columns)
+    _draw_panel_a(fig.add_subplot(grid[0, 0]), c["sigma"])
     if runs:
-        top = fig.add_subplot(grid[0, 1])
-        _draw_panel_b((top, fig.add_subplot(grid[1, 1], sharex=top)), runs)
-    top = fig.add_subplot(grid[0, columns - 1])
-    _draw_panel_c((top, fig.add_subplot(grid[1, columns - 1], sharex=top)), c)
+        rows = grid[0, 1].subgridspec(2, 1, height_ratios=(1.6, 1.0))
+        top = fig.add_subplot(rows[0])
+        _draw_panel_b((top, fig.add_subplot(rows[1], sharex=top)), runs)
+    rows = grid[0, columns - 1].subgridspec(3, 1, height_ratios=(1.6, 1.0, 0.8))
+    top = fig.add_subplot(rows[0])
+    _draw_panel_c((top, fig.add_subplot(rows[1], sharex=top), fig.add_subplot(rows[2], sharex=top)), c)
     fig.suptitle("Figure 2: a Gaussian policy clipped to its Box [−1, 1] (Revisiting PPO, §3.2)", fontsize=11)
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -1,7 +1,8 @@
 """Tests of action_bounds_study.py (Revisiting PPO §3.2, Figure 2): the panel-a densities against quadrature and
-10⁶ tanh samples, the panel-c closed forms against Monte Carlo and quadrature (the clipped KL's bound and limits, the
-effective ratio where nothing is clipped, the naive ratio at the bound), panel b on synthetic tensorboard sweeps, and
-the CLI's figure and summary with the numbers the issue quotes. Seeded; about ten seconds on 2 cores."""
+10⁶ tanh samples, the panel-c closed forms against scipy, Monte Carlo and quadrature (the clipped KL's bound and
+limits, the effective ratio where nothing is clipped, the naive ratio at the bound, the naive KL, the tanh pair's
+ratio and KL), panel b on synthetic tensorboard sweeps, and the CLI's figure and summary with the numbers the issue
+and docs/action_bounds.md quote. Seeded."""
 
 import os
 import re
@@ -68,6 +69,16 @@ def test_tanh_density_matches_samples():
 
 
 # ---------------------------------------------------------------- panel c
+@pytest.mark.parametrize(
+    "mu, sigma, delta", [(0.0, 0.5, DELTA), (1.3, 0.5, DELTA), (-0.4, 0.2, 0.05), (2.0, 1.5, -0.7)]
+)
+def test_ppo_log_ratio_matches_scipy(mu, sigma, delta):
+    """log N(u; μ + δ, σ²) − log N(u; μ, σ²), from scipy's log densities, at samples and far out."""
+    u = np.concatenate([np.random.default_rng(6).normal(mu, sigma, 1000), [mu - 30 * sigma, mu, mu + 30 * sigma]])
+    expected = norm.logpdf(u, mu + delta, sigma) - norm.logpdf(u, mu, sigma)
+    np.testing.assert_allclose(abs_.ppo_log_ratio(u, mu, sigma, delta), expected, rtol=1e-9, atol=1e-9)
+
+
 def test_ppo_log_ratio_is_flat():
     """log r ~ N(-δ²/(2σ²), δ²/σ²) = N(-0.2, 0.4) whatever μ."""
     for mu in MUS:
@@ -157,6 +168,78 @@ def test_naive_log_ratio_at_the_bound():
         assert abs_.effective_log_ratio(1.3, mu, SIGMA, DELTA) == pytest.approx(np.log(tail))
 
 
+def reference_naive_kl(mu, sigma, delta):
+    """−E_{u ~ N1}[log N2(a)/N1(a)], a = clip(u): quadrature inside the Box plus each bound's mass times the log ratio
+    of the Gaussian densities at that bound."""
+    p, q = norm(mu, sigma), norm(mu + delta, sigma)
+    inside = quad(lambda u: p.pdf(u) * (q.logpdf(u) - p.logpdf(u)), -1, 1)
+    return -(inside + p.cdf(-1) * (q.logpdf(-1) - p.logpdf(-1)) + p.sf(1) * (q.logpdf(1) - p.logpdf(1)))
+
+
+@pytest.mark.parametrize("mu", MUS)
+def test_naive_kl_matches_quadrature_and_monte_carlo(mu):
+    kl = abs_.naive_kl(mu, SIGMA, DELTA)
+    assert kl == pytest.approx(reference_naive_kl(mu, SIGMA, DELTA), abs=1e-9)
+    u = np.random.default_rng([7, MUS.index(mu)]).normal(mu, SIGMA, 400_000)
+    assert_within_se(-abs_.naive_log_ratio(u, mu, SIGMA, DELTA), kl)
+    c = abs_.panel_c([mu], SIGMA)
+    assert c["naive_kl"][0] == pytest.approx(kl, abs=1e-15) and c["naive_kl"][0] == -c["naive_mean"][0]
+
+
+def test_naive_kl_is_no_divergence():
+    """Negative where the mass piles up at the lower bound; past the upper bound it grows as −(naive log ratio at 1),
+    by 1.26 per unit of μ at σ = 0.5, without limit."""
+    assert abs_.naive_kl(-1.0, SIGMA, DELTA) == pytest.approx(-0.0523, abs=1e-4)
+    for mu in (4.0, 6.0):
+        at_bound = (2 * DELTA * (1 - mu) - DELTA**2) / (2 * SIGMA**2)
+        assert abs_.naive_kl(mu, SIGMA, DELTA) == pytest.approx(-at_bound, abs=1e-9)
+    assert abs_.naive_kl(6.0, SIGMA, DELTA) - abs_.naive_kl(5.0, SIGMA, DELTA) == pytest.approx(DELTA / SIGMA**2)
+
+
+def test_tanh_log_ratio_is_ppos_through_the_jacobian():
+    u = np.concatenate([np.random.default_rng(8).normal(0.5, 2.0, 10_000), [-40.0, -19.0, 19.0, 40.0]])
+    for mu in MUS:
+        ratio = abs_.tanh_log_ratio(u, mu, SIGMA, DELTA)
+        assert np.all(np.isfinite(ratio))  # also where tanh(u) rounds to ±1
+        np.testing.assert_allclose(ratio, abs_.ppo_log_ratio(u, mu, SIGMA, DELTA), rtol=1e-9, atol=1e-9)
+    # the log density of a = tanh(u) from u is the log of panel a's tanh density at a, where that is not 0
+    u = np.linspace(-3, 3, 61)
+    for mu, sigma in ((0.0, 0.5), (1.0, 0.3), (-0.7, 1.0)):
+        expected = np.log(abs_.tanh_density(np.tanh(u), mu, sigma))
+        assert abs_.tanh_log_density(u, mu, sigma) == pytest.approx(expected, rel=1e-7, abs=1e-7)
+
+
+def reference_tanh_kl(mu, sigma, delta):
+    """KL(tanh N1 ‖ tanh N2) by quadrature over the actions a ∈ (−1, 1): panel a's tanh density of N1 times the log
+    ratio of the two densities φ(atanh a)/(1 − a²), from scipy."""
+
+    def log_density(a, m):
+        return norm.logpdf(np.arctanh(a), m, sigma) - np.log1p(-(a**2))
+
+    def integrand(a):
+        return abs_.tanh_density(a, mu, sigma) * (log_density(a, mu) - log_density(a, mu + delta))
+
+    return quad(integrand, -1, 1, points=(np.tanh(mu),))
+
+
+@pytest.mark.parametrize("mu", MUS)
+def test_tanh_kl_matches_quadrature_and_monte_carlo(mu):
+    kl = abs_.tanh_kl(mu, SIGMA, DELTA)
+    assert isinstance(kl, float) and kl == pytest.approx(0.2, abs=1e-12)
+    assert kl == pytest.approx(reference_tanh_kl(mu, SIGMA, DELTA), abs=1e-8)
+    a = np.tanh(np.random.default_rng([9, MUS.index(mu)]).normal(mu, SIGMA, 400_000))
+    log_ratio = np.log(abs_.tanh_density(a, mu + DELTA, SIGMA) / abs_.tanh_density(a, mu, SIGMA))
+    assert_within_se(-log_ratio, kl)
+
+
+@pytest.mark.parametrize("sigma", [0.1, 0.5, 1.0])
+def test_tanh_kl_is_the_gaussians_kl_at_every_mu(sigma):
+    mus = np.linspace(-3, 4, 141)
+    kl = abs_.tanh_kl(mus, sigma, abs_.shift_for_kl(sigma, 0.2))
+    assert kl.shape == mus.shape and kl == pytest.approx(np.full(141, 0.2), abs=1e-12)
+    assert abs_.panel_c(mus[:5], sigma)["tanh_kl"] == pytest.approx(np.full(5, 0.2), abs=1e-12)
+
+
 # ---------------------------------------------------------------- panel b
 def write_run(folder, fractions, errors, step=2048):
     from torch.utils.tensorboard import SummaryWriter
@@ -233,9 +316,41 @@ def test_check_args_one_line_errors():
 
 
 # ---------------------------------------------------------------- the CLI
-def summary_row(summary: str, mu: str) -> list:
-    (row,) = [line for line in summary.splitlines() if line.startswith(f"| {mu} ")]
-    return [cell.strip() for cell in row.strip("|").split("|")]
+def summary_rows(summary: str) -> dict:
+    """{μ cell: {column header: cell}} of the summary's panel-c table."""
+    lines = summary.splitlines()
+    start = next(k for k, line in enumerate(lines) if line.startswith("| μ |"))
+
+    def cells(line):
+        return [cell.strip() for cell in line.strip().strip("|").split("|")]
+
+    header, rows = cells(lines[start]), {}
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        row = cells(line)
+        rows[row[0]] = dict(zip(header, row))
+    return rows
+
+
+# the rows of docs/action_bounds.md's table, to 3 decimals (the KL to 4): mean and std per log ratio
+DOCS_TABLE = {
+    "-0.1581 (−δ/2)": dict(
+        kl=0.1987, naive_kl=0.190, effective=(-0.199, 0.628), naive=(-0.190, 0.601), at_bound=1.265, decides=0.000
+    ),
+    "0": dict(kl=0.1975, naive_kl=0.200, effective=(-0.199, 0.631), naive=(-0.200, 0.607), at_bound=1.065, decides=0),
+    "1": dict(
+        kl=0.1313, naive_kl=0.452, effective=(-0.159, 0.609), naive=(-0.452, 0.369), at_bound=-0.200, decides=0.227
+    ),
+    "2": dict(
+        kl=0.0116, naive_kl=1.470, effective=(-0.020, 0.258), naive=(-1.470, 0.048), at_bound=-1.465, decides=0.735
+    ),
+}
+
+
+def mean_std(cell: str) -> tuple:
+    mean, std = cell.split("±")
+    return round(float(mean), 3), round(float(std), 3)
 
 
 def test_main_writes_the_figure_and_the_issues_numbers(tmp_path, sweep):
@@ -244,15 +359,39 @@ def test_main_writes_the_figure_and_the_issues_numbers(tmp_path, sweep):
     with open(out.summary_path) as f:
         summary = f.read()
     assert summary == out.summary
-    kl = {mu: float(summary_row(summary, mu)[2]) for mu in ("-0.1581 (−δ/2)", "0", "1", "2")}
+    rows = summary_rows(summary)
+    assert list(rows) == ["-0.1581 (−δ/2)", "0", "0.5", "1", "1.5", "2"]
+    kl = {mu: float(row["KL(clip N2 ‖ clip N1)"]) for mu, row in rows.items()}
     assert round(kl["-0.1581 (−δ/2)"], 3) == 0.199  # the issue: 0.199 at μ = -δ/2
     assert round(kl["1"], 2) == 0.13 and round(kl["2"], 2) == 0.01  # 0.13 at μ = 1, 0.01 at μ = 2
     assert kl["0"] == pytest.approx(0.1975, abs=1e-4)
-    one = summary_row(summary, "1")
-    assert one[3] == "-0.2000 ± 0.6325"  # PPO's log ratio, whatever μ
-    assert float(one[7]) == pytest.approx(norm.cdf((np.log(1.2) + 0.2) / np.sqrt(0.4)) - 0.5, abs=1e-4)
+    for mu, expected in DOCS_TABLE.items():  # docs/action_bounds.md's table, cell by cell
+        row = rows[mu]
+        assert round(float(row["KL(clip N2 ‖ clip N1)"]), 4) == expected["kl"], mu
+        assert round(float(row["naive KL"]), 3) == expected["naive_kl"], mu
+        assert round(float(row["tanh KL"]), 3) == 0.200, mu
+        assert row["log PPO ratio"] == "-0.2000 ± 0.6325"  # PPO's log ratio, whatever μ
+        assert mean_std(row["log effective ratio"]) == expected["effective"], mu
+        assert mean_std(row["log naive ratio"]) == expected["naive"], mu
+        assert round(float(row["naive log ratio at a = 1"]), 3) == expected["at_bound"], mu
+        assert round(float(row["decides differently"]), 3) == expected["decides"], mu
+    decides = float(rows["1"]["decides differently"])
+    assert decides == pytest.approx(norm.cdf((np.log(1.2) + 0.2) / np.sqrt(0.4)) - 0.5, abs=1e-4)
+    # the naive KL is minus the mean naive log ratio, in every row
+    for row in rows.values():
+        assert float(row["naive KL"]) == -float(row["log naive ratio"].split("±")[0])
+    # the docs' other panel-c numbers: the grid's ends, the limit of the decides-differently share
+    c = out.panel_c
+    assert c["mu"][-1] == 2.5 and round(c["naive_at_bound"][-1], 2) == -2.10 and round(c["naive_kl"][-1], 2) == 2.10
+    assert "naive KL goes from -0.0523 to +2.0976 (at μ = 2.5)" in summary
+    limit = 1 - (norm.cdf((np.log(1.2) + 0.2) / np.sqrt(0.4)) - norm.cdf((np.log(0.8) + 0.2) / np.sqrt(0.4)))
+    assert round(limit, 3) == 0.758 and abs_.decides_differently(8.0, SIGMA, DELTA) == pytest.approx(limit, abs=1e-9)
     assert "Panel b" not in summary
     with_b = abs_.main(["--results-dir", str(tmp_path / "b"), "--num-mu", "36", "--runs", str(sweep)])
     assert "| Hopper-v5 | ppo | 2 | 6,144 | 30.00 % | 35.00 % | 0.0400 | 0.0550 |" in with_b.summary
     titles = [ax.get_title() for ax in with_b.figure.axes]
     assert [t[:3] for t in titles if t] == ["(a)", "(b)", "(c)"]
+    # panel c draws the naive, tanh and clipped KLs
+    labels = [line.get_label() for ax in with_b.figure.axes for line in ax.get_lines()]
+    for label in ("naive KL", "tanh pair", "KL(clip N₂ ‖ clip N₁)"):
+        assert any(label in text for text in labels), label
