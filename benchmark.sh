@@ -28,7 +28,8 @@ update and stops (exit 130 or 143), so the next sweep resumes it.
   --algos "A B ..."     algorithms: ppo_plus ppo trpo sac (with --preset: keep only these algorithms' configs)
   --envs "E1 E2 ..."    env ids (default: the preset's, or Hopper-v5)
   --seeds S             "1-5", "1 2 3" or "1,2,3" (default: the preset's seed count, or 1-5)
-  --total-timesteps N   the budget of every run (default: 1M; 5M for Humanoid-v5 and the Dog tasks)
+  --total-timesteps N   the budget of every run (default: 1M; 5M for Humanoid-v5 and the Dog tasks, as the
+                        authors' PPO+ launcher sets them)
   --algo-args "A=FLAGS" extra flags for algorithm A only (repeatable; FLAGS are split on spaces)
   --workers N           runs at once (default: the number of cores); each run uses one thread
   --out DIR             the sweep folder (default: results/benchmark/<preset>, or results/benchmark/custom)
@@ -80,7 +81,11 @@ declare -A SCRIPT=([ppo_plus]=ppo_plus_continuous.py [ppo]=ppo_continuous.py [tr
 MUJOCO_ENVS="Hopper-v5 Walker2d-v5 HalfCheetah-v5 Ant-v5 Humanoid-v5"
 DOG_ENVS="dm_control/dog-stand-v0 dm_control/dog-walk-v0 dm_control/dog-trot-v0 dm_control/dog-run-v0"
 
-# the budgets of the authors' setup: 1M env steps, 5M for Humanoid and the Dog tasks
+# the budgets of the authors' setup: 1M env steps, 5M for Humanoid and the Dog tasks. The paper's text gives no
+# budget; github kallel-mahdi/supersac does: run_ppo_plus.py at 9d7cf193 (train(): max_steps = 5_000_000 for
+# Humanoid-v5, HumanoidStandup-v5 and the Dog tasks stand, walk, trot, with run added in later scripts such as
+# run_ppo_plus_off.py at 9975585e; --max_steps defaults to 1_000_000) and their Figure 4 plot, plots/benchmark.py at
+# 8f3bff1 (MAX_STEPS: 1e6 per MuJoCo task, 5e6 for Humanoid-v5)
 default_budget() {
   case "$1" in
     Humanoid-v5 | dm_control/dog-*) echo 5000000 ;;

@@ -13,10 +13,16 @@
 #         the `.done` filter, which reads each sweep's own `logs/`). An argument is split at its first `=` unless it is
 #         an existing path (`./a=b` is the folder `a=b`; `lab=a=b` labels it); plain DIRs and LABEL=DIR do not mix;
 #         labels and NAME are letters, digits and . _ + - (no `__`).
+#         Panels and table columns go in Figure 4's order (Hopper, Walker2d, HalfCheetah, Ant, Humanoid), other
+#         envs after them, sorted; each panel's title gives its env's budget (the `.done` marker's
+#         --total-timesteps, else the largest logged step).
+#         With --compare A B instead: writes nothing and prints, per DIR and env, config A minus config B on the
+#         per-seed means of the last --last values, with a Welch 95% interval and a percentile bootstrap one.
 # Usage:  python plot_results.py                                   # ./runs -> runs/runs.{png,md}
 #         python plot_results.py results/benchmark/mujoco results/benchmark/dog --out-dir figures
 #         python plot_results.py v1=results/benchmark/mujoco v2=results/benchmark/mujoco2 --name v1_vs_v2 --out-dir figs
 #         python plot_results.py runs --key eval/episodic_return --window 1 --bin-size 10000
+#         python plot_results.py docs/evidence/fig4 --compare ppo_plus ppo
 import math
 import re
 import sys
@@ -53,11 +59,15 @@ class Args:
     name: Optional[str] = None
     """with LABEL=DIR arguments (and only then, required): the combined outputs' name, NAME.png and NAME.md"""
     resamples: int = 10000
-    """the number of bootstrap resamples of the aggregate's 95% confidence interval"""
+    """the number of bootstrap resamples of the aggregate's 95% confidence interval (and of --compare's)"""
     seed: int = 0
-    """seed of the bootstrap"""
+    """seed of the bootstraps"""
     include_unfinished: bool = False
     """in a benchmark.sh sweep, also use runs without a `logs/<config>/<env>__<seed>.done` (running, failed, killed)"""
+    compare: Annotated[Optional[Tuple[str, str]], tyro.conf.arg(metavar="A B")] = None
+    """print config A minus config B per env (Welch 95% CI, bootstrap CI) instead of writing the figure and table"""
+    last: int = 5
+    """with --compare: each seed's score is the mean of its last this many logged values of --key"""
 
 
 class RunName(NamedTuple):
@@ -72,6 +82,7 @@ class Run(NamedTuple):
     path: Path
     steps: np.ndarray  # the raw logged steps of --key, in step order
     values: np.ndarray  # the raw logged values of --key
+    budget: Optional[int] = None  # --total-timesteps of its benchmark.sh `.done` marker, where it has one
 
 
 def warn(message: str) -> None:
@@ -166,6 +177,19 @@ def finished_only(runs: Dict[Tuple[str, str, int], Run], logs: Path) -> Dict[Tup
     return kept
 
 
+def marker_budget(marker: Path) -> Optional[int]:
+    """The --total-timesteps of the command a benchmark.sh `.done` marker records, or None (no marker, no flag)."""
+    if not marker.is_file():
+        return None
+    found = re.search(r"--total-timesteps[= ](\d+)", marker.read_text())
+    return int(found.group(1)) if found else None
+
+
+def with_budgets(runs: Dict[Tuple[str, str, int], Run], logs: Path) -> Dict[Tuple[str, str, int], Run]:
+    """The runs of a benchmark.sh sweep, each with the budget its `logs/<exp>/<env>__<seed>.done` marker records."""
+    return {k: r._replace(budget=marker_budget(logs / k[1] / f"{k[0]}__{k[2]}.done")) for k, r in runs.items()}
+
+
 def relabel(runs: Dict[Tuple[str, str, int], Run], label: str) -> Dict[Tuple[str, str, int], Run]:
     """A sweep's runs under its LABEL=DIR label: every exp becomes LABEL where the runs have one exp (over all
     envs), and LABEL/exp where they have several."""
@@ -178,6 +202,37 @@ def relabel(runs: Dict[Tuple[str, str, int], Run], label: str) -> Dict[Tuple[str
 
 
 # ---------------------------------------------------------------- maths
+PAPER_ORDER = ("Hopper", "Walker2d", "HalfCheetah", "Ant", "Humanoid")  # Figure 4's panels, in the paper's order
+
+
+def env_order(envs) -> List[str]:
+    """The envs in panel and column order: the MuJoCo tasks in Figure 4's order (Hopper, Walker2d, HalfCheetah, Ant,
+    Humanoid; any version, `Hopper-v5` or `Hopper-v4`), then every other env, sorted."""
+
+    def rank(env):
+        task = re.fullmatch(r"(\w+)-v\d+", env)
+        task = task.group(1) if task else None
+        return (PAPER_ORDER.index(task) if task in PAPER_ORDER else len(PAPER_ORDER), env)
+
+    return sorted(set(envs), key=rank)
+
+
+def env_budgets(runs) -> Dict[str, int]:
+    """{env: its budget in env steps}: the largest over its runs of each run's `.done` --total-timesteps, or, for a
+    run without one, its largest logged step."""
+    out = {}
+    for (env, _, _), run in runs.items():
+        out[env] = max(out.get(env, 0), run.budget if run.budget is not None else int(run.steps[-1]))
+    return out
+
+
+def fmt_steps(n: int) -> str:
+    """1000000 -> 1M, 2500000 -> 2.5M, 200000 -> 200k, 98304 -> 98,304."""
+    if n >= 1_000_000 and n % 100_000 == 0:
+        return f"{n / 1e6:g}M"
+    return f"{n // 1000}k" if n % 1000 == 0 and n > 0 else f"{n:,}"
+
+
 def eval_spacing(runs) -> int:
     """The default --bin-size of a figure: the lower median of the spacings between consecutive logged steps, pooled
     over all its runs, each run's first logged step counting as its spacing from step 0 (the scripts first evaluate
@@ -280,6 +335,55 @@ def iqm_with_ci(per_env: List[np.ndarray], resamples: int = 10000, seed: int = 0
     return point, low, high
 
 
+def last_means(runs, env: str, exp: str, last: int = 5) -> np.ndarray:
+    """One score per seed of (env, exp), in seed order: the mean of that run's last `last` logged (raw) values."""
+    return np.array([r.values[-last:].mean() for (e, x, _), r in sorted(runs.items()) if e == env and x == exp])
+
+
+def welch_interval(a, b, level: float = 0.95):
+    """Welch's t interval for mean(a) - mean(b), the two samples independent with unequal variances:
+    SE = sqrt(s_a^2 / n_a + s_b^2 / n_b) (sample variances, ddof 1), Welch-Satterthwaite
+    df = SE^4 / ((s_a^2 / n_a)^2 / (n_a - 1) + (s_b^2 / n_b)^2 / (n_b - 1)), and the interval
+    difference -/+ t_{df, (1 + level) / 2} * SE (scipy.stats.t). -> (difference, low, high, df, t * SE); with
+    SE = 0 the interval is the point and df is nan. Needs at least 2 values a side."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if min(len(a), len(b)) < 2:
+        raise ValueError("Welch's interval needs at least 2 values a side")
+    diff = float(a.mean() - b.mean())
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    se = math.sqrt(va + vb)
+    if se == 0:
+        return diff, diff, diff, math.nan, 0.0
+    df = float((va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1)))
+    half = float(scipy.stats.t.ppf((1 + level) / 2, df) * se)
+    return diff, diff - half, diff + half, df, half
+
+
+def bootstrap_interval(a, b, resamples: int = 10000, seed: int = 0, level: float = 0.95):
+    """Percentile bootstrap interval for mean(a) - mean(b): each sample resampled with replacement on its own
+    (scipy.stats.bootstrap, unpaired), seeded. -> (low, high), (None, None) where it cannot be computed. With 3
+    values a side a resampled mean takes at most 10 values and the interval is too narrow: for information only."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if min(len(a), len(b)) < 2 or (np.all(a == a[0]) and np.all(b == b[0])):
+        return None, None
+
+    def statistic(x, y, axis=-1):
+        return x.mean(axis=axis) - y.mean(axis=axis)
+
+    res = scipy.stats.bootstrap(
+        (a, b),
+        statistic,
+        n_resamples=resamples,
+        vectorized=True,
+        paired=False,
+        confidence_level=level,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    )
+    low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    return (low, high) if np.isfinite(low) and np.isfinite(high) else (None, None)
+
+
 # ---------------------------------------------------------------- outputs
 def seed_counts(runs) -> Dict[str, Tuple[int, int]]:
     """{exp: (fewest, most) seeds over its envs}."""
@@ -302,7 +406,7 @@ def write_table(path: Path, name: str, runs, key: str, resamples: int = 10000, s
     """Writes the markdown tables of final returns and of the aggregate over envs; returns the aggregate as
     {exp: {"iqm", "low", "high", "mean", "envs", "runs"}}."""
     finals = final_returns(runs)
-    envs = sorted({env for env, _ in finals})
+    envs = env_order(env for env, _ in finals)
     exps = sorted({exp for _, exp in finals})
     lines = [f"# {name}: final `{key}`", ""]
     cells, steps = [], []
@@ -355,29 +459,116 @@ def write_table(path: Path, name: str, runs, key: str, resamples: int = 10000, s
     return aggregate
 
 
+def compare_table(name: str, runs, a: str, b: str, key: str, last: int = 5, resamples: int = 10000, seed: int = 0):
+    """The markdown lines of --compare A B: per env (Figure 4's order) that has runs of A or B, each side's per-seed
+    scores (last_means) as mean ± SE (seeds), A minus B, its Welch 95% interval (welch_interval), whether that
+    excludes 0, and a percentile bootstrap interval (bootstrap_interval), for information only."""
+    header = [
+        "env",
+        f"{a}: mean ± SE (seeds)",
+        f"{b}: mean ± SE (seeds)",
+        f"{a} − {b}",
+        "Welch 95% CI",
+        "df",
+        "t·SE",
+        "CI excludes 0",
+        "bootstrap 95% CI (information only)",
+    ]
+    rows = []
+    for env in env_order(e for e, x, _ in runs if x in (a, b)):
+        xa, xb = last_means(runs, env, a, last), last_means(runs, env, b, last)
+        side = [f"{mean_se(x)[0]:.1f} ± {mean_se(x)[1]:.1f} ({len(x)})" if len(x) else "-" for x in (xa, xb)]
+        if min(len(xa), len(xb)) < 2:
+            diff = f"{xa.mean() - xb.mean():.1f}" if min(len(xa), len(xb)) else "-"
+            rows.append([env, *side, diff] + ["n/a (fewer than 2 seeds a side)"] + ["-"] * 4)
+            continue
+        diff, low, high, df, half = welch_interval(xa, xb)
+        excludes = f"yes, {a} above" if low > 0 else f"yes, {a} below" if high < 0 else "no"
+        blow, bhigh = bootstrap_interval(xa, xb, resamples, seed)
+        boot = "n/a" if blow is None else f"[{blow:.1f}, {bhigh:.1f}]"
+        rows.append([env, *side, f"{diff:.1f}", f"[{low:.1f}, {high:.1f}]", f"{df:.2f}", f"{half:.1f}", excludes, boot])
+    caption = (
+        f"Each seed's score is the mean of its last {last} logged (raw) `{key}` values. Welch: the difference of "
+        f"the two means ± t(0.975, df) · SE, SE = sqrt(s_A²/n_A + s_B²/n_B) with sample variances, df by "
+        f"Welch–Satterthwaite; the interval excludes 0 only where the difference exceeds t·SE. Bootstrap: percentile "
+        f"interval, {resamples} resamples, each config's seeds resampled on their own, seed {seed}; with 3 seeds a "
+        f"side a resampled mean takes at most 10 values, so it is too narrow: for information only."
+    )
+    lines = [f"# {name}: {a} − {b}, each seed's mean of its last {last} evaluations", ""]
+    return lines + md_table(header, rows) + ["", caption]
+
+
 MARKER_MAX_POINTS = 20  # a line of at most this many points also gets a marker at each (a 1-point line shows at all)
 
 
+def grid(n: int) -> Tuple[int, int]:
+    """(rows, columns) of n panels: one row of up to 3, two columns beyond that (5 panels: 3 rows of 2, the sixth
+    cell holding the legend), so that each panel stays legible where the README shows the figure at its page's
+    width."""
+    ncols = n if n <= 3 else 2
+    return math.ceil(n / ncols), ncols
+
+
+def smoothing_text(runs, bin_size: int, window: int) -> str:
+    """How the curves were smoothed: in evaluations where every bin holds at most one logged value of each run (the
+    default --bin-size, the logged eval spacing, does that), else in bins."""
+    single = all(len(np.unique(np.floor(r.steps / bin_size + 0.5))) == len(r.steps) for r in runs.values())
+    if window == 1:
+        return f"no smoothing (bins of {bin_size} steps)" if single else f"means within bins of {bin_size} steps"
+    if single:
+        return f"trailing mean over {window} evaluations (bins of {bin_size} steps)"
+    return f"trailing mean over {window} bins of {bin_size} steps"
+
+
+def seed_text(runs) -> str:
+    """The seeds per config (fewest to most over its envs), and their ids where every config has the same in every
+    env."""
+    counts = seed_counts(runs)
+    text = "seeds per env: " + ", ".join(f"{exp} {fmt_count(counts[exp])}" for exp in sorted(counts))
+    ids = {}
+    for env, exp, seed in runs:
+        ids.setdefault((env, exp), set()).add(seed)
+    same = {tuple(sorted(v)) for v in ids.values()}
+    if len(same) == 1:
+        (only,) = same
+        if len(only) > 2 and only == tuple(range(only[0], only[-1] + 1)):
+            text += f" (seeds {only[0]}–{only[-1]})"
+        else:
+            text += f" (seed{'s' if len(only) > 1 else ''} {', '.join(map(str, only))})"
+    return text
+
+
+def wrap_parts(parts: List[str], width: int) -> List[str]:
+    """Lines of at most `width` characters joining the parts with `, `, breaking between parts (and inside a part
+    only where it is longer than a line)."""
+    lines = []
+    for part in parts:
+        if lines and len(lines[-1]) + 2 + len(part) <= width:
+            lines[-1] += ", " + part
+        else:
+            lines += textwrap.wrap(part, width)
+    return lines
+
+
 def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_return", band: str = "se"):
-    """One panel per env (sorted, ≤ 3 columns), one line per exp (same colour in every panel) with a ± SE (or ± std)
-    band of the binned, smoothed curves over seeds; markers on a line of ≤ MARKER_MAX_POINTS points. Returns the
+    """One panel per env (env_order; grid), titled with its budget (env_budgets), one line per exp (same colour in
+    every panel) with a ± SE (or ± std) band of the binned, smoothed curves over seeds; markers on a line of
+    ≤ MARKER_MAX_POINTS points; the legend in a spare grid cell where there is one, else below. Returns the
     figure."""
-    envs = sorted({env for env, _, _ in runs})
+    envs = env_order(env for env, _, _ in runs)
     exps = sorted({exp for _, exp, _ in runs})
+    budgets = env_budgets(runs)
     palette = plt.get_cmap("tab10" if len(exps) <= 10 else "tab20")
     colours = {exp: palette(k % palette.N) for k, exp in enumerate(exps)}
-    ncols = min(3, len(envs))
-    nrows = math.ceil(len(envs) / ncols)
+    nrows, ncols = grid(len(envs))
+    spare = nrows * ncols - len(envs)
     width = max(6.0, 5.0 * ncols)
-    counts = seed_counts(runs)
-    title = [
-        f"{name}: mean ± {'SE' if band == 'se' else 'std'} over seeds, rolling mean over {window} bin(s) of "
-        f"{bin_size} steps",
-        "seeds per env: " + ", ".join(f"{exp} {fmt_count(counts[exp])}" for exp in exps),
-    ]
-    title = [wrapped for line in title for wrapped in textwrap.wrap(line, int(9 * width))]
+    title = wrap_parts(
+        [f"{name}: mean ± {'SE' if band == 'se' else 'std'} over seeds", smoothing_text(runs, bin_size, window)],
+        int(9 * width),
+    ) + textwrap.wrap(seed_text(runs), int(9 * width))
     legend_cols = min(len(exps), 2 * ncols)
-    legend_inches = 0.3 * math.ceil(len(exps) / legend_cols) + 0.15
+    legend_inches = 0.0 if spare else 0.3 * math.ceil(len(exps) / legend_cols) + 0.15
     height = 3.6 * nrows + 0.25 * len(title) + 0.3 + legend_inches
     fig, axes = plt.subplots(nrows, ncols, figsize=(width, height), squeeze=False)
     for ax, env in zip(axes.flat, envs):
@@ -394,17 +585,22 @@ def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_
             marker = "o" if len(bins) <= MARKER_MAX_POINTS else None
             ax.plot(bins, mean, color=colours[exp], label=exp, lw=1.6, marker=marker, ms=4)
             ax.fill_between(bins, mean - spread, mean + spread, color=colours[exp], alpha=0.2, lw=0)
-        ax.set_title(env)
+        ax.set_title(f"{env}, {fmt_steps(budgets[env])} steps")
         ax.set_xlabel("env steps")
         ax.set_ylabel(key.split("/")[-1].replace("_", " "))
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
         ax.grid(alpha=0.3)
+    fig.suptitle("\n".join(title))
+    fig.tight_layout(rect=(0, legend_inches / height, 1, 1))
+    handles = [plt.Line2D([], [], color=colours[exp], lw=2) for exp in exps]
+    if spare:  # the legend goes where the spare cells were
+        cells = [ax.get_position() for ax in axes.flat[len(envs) :]]
+        box = (cells[0].x0, cells[0].y0, cells[-1].x1 - cells[0].x0, cells[0].y1 - cells[0].y0)
+        fig.legend(handles, exps, loc="center", bbox_to_anchor=box, ncol=spare, frameon=False, fontsize="large")
+    else:
+        fig.legend(handles, exps, loc="lower center", ncol=legend_cols, frameon=False)
     for ax in axes.flat[len(envs) :]:
         fig.delaxes(ax)
-    fig.suptitle("\n".join(title))
-    handles = [plt.Line2D([], [], color=colours[exp], lw=2) for exp in exps]
-    fig.legend(handles, exps, loc="lower center", ncol=legend_cols, frameon=False)
-    fig.tight_layout(rect=(0, legend_inches / height, 1, 1))
     return fig
 
 
@@ -419,6 +615,8 @@ def check_args(args: Args) -> None:
         (args.bin_size is not None and args.bin_size <= 0, "--bin-size must be positive"),
         (args.resamples < 1, "--resamples must be positive"),
         (not args.dirs, "give at least one DIR"),
+        (args.last < 1, "--last must be at least 1"),
+        (args.compare is not None and len(set(args.compare or ())) < 2, "--compare needs two different configs"),
     ]
     for failed, message in problems:
         if failed:
@@ -470,8 +668,8 @@ def read_sweep(run_root: Path, args: Args) -> Dict[Tuple[str, str, int], Run]:
     --include-unfinished). Refuses, with one line, a DIR left with none."""
     runs = load_runs(run_root, args.key)
     logs = run_root.parent / "logs"
-    if run_root.name == "runs" and logs.is_dir() and not args.include_unfinished:
-        runs = finished_only(runs, logs)
+    if run_root.name == "runs" and logs.is_dir():
+        runs = with_budgets(runs if args.include_unfinished else finished_only(runs, logs), logs)
     if not runs:
         raise SystemExit(
             f"error: no runs with {args.key!r} in {run_root}"
@@ -507,9 +705,20 @@ def main(argv=None) -> List[Path]:
     for given in args.dirs if labelled is None else []:
         run_root, name = resolve_dir(given)
         out = Path(args.out_dir) if args.out_dir else Path(given)
-        if any(out.resolve() == o.resolve() and name == n for _, n, o in targets):
+        if args.compare is None and any(out.resolve() == o.resolve() and name == n for _, n, o in targets):
             raise SystemExit(f"error: two DIRs named {name!r} would write the same {out / name}.png")
         targets.append((read_sweep(run_root, args), name, out))
+    if args.compare is not None:
+        for runs, name, _ in targets:
+            missing = [c for c in args.compare if c not in {exp for _, exp, _ in runs}]
+            if missing:
+                configs = ", ".join(sorted({exp for _, exp, _ in runs}))
+                raise SystemExit(
+                    f"error: --compare: no runs of {', '.join(missing)} in {name} (its configs: {configs})"
+                )
+        for runs, name, _ in targets:
+            print("\n".join(compare_table(name, runs, *args.compare, args.key, args.last, args.resamples, args.seed)))
+        return []
     return [path for runs, name, out in targets for path in write_outputs(runs, name, out, args)]
 
 

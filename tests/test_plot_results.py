@@ -1,7 +1,7 @@
 """Tests of plot_results.py: run-name parsing, binning and smoothing, the curve statistics, the final-return and
-aggregate (IQM, stratified bootstrap) tables, the figure, duplicate and unparsable run folders, LABEL=DIR comparisons
-of several sweeps, and the CLI's one-line errors -- on synthetic tensorboard event files with hand-computable values.
-Seeded; a few seconds."""
+aggregate (IQM, stratified bootstrap) tables, the figure (Figure 4's panel order, budgets, grid), duplicate and
+unparsable run folders, LABEL=DIR comparisons of several sweeps, --compare's Welch and bootstrap intervals, and the
+CLI's one-line errors -- on synthetic tensorboard event files with hand-computable values. Seeded; a few seconds."""
 
 import math
 import re
@@ -265,7 +265,7 @@ def test_degenerate_aggregate_gives_na(tmp_path):
     # a: Hopper scores 0, 1; Ant 0, 0 -> IQM of [0, 0, 0, 1] = 0; the CI is computable (not all equal)
     assert cells[("a", "IQM")] == "0.000" and cells[("a", "95% CI")] != "n/a"
     assert "every run there scores 0.0" in text and "Ant-v5" in text
-    assert table_cells(text, "| exp | Ant-v5 |")[("b", "Ant-v5")] == "-"
+    assert table_cells(text, "| exp | Hopper-v5 | Ant-v5 |")[("b", "Ant-v5")] == "-"  # Figure 4's order
 
 
 def test_png_and_figure(sweep, outputs):
@@ -274,8 +274,11 @@ def test_png_and_figure(sweep, outputs):
     runs = pr.load_runs(sweep / "runs", KEY)
     fig = pr.plot("mujoco", runs, 20000, 5, KEY)
     assert len(fig.axes) == len(ENVS)
-    assert [ax.get_title() for ax in fig.axes] == sorted(ENVS)
-    assert "mujoco" in fig._suptitle.get_text() and "ppo 3" in fig._suptitle.get_text()
+    # the markers say `cmd`, no --total-timesteps: each env's budget is its largest logged step, 100000
+    assert [ax.get_title() for ax in fig.axes] == [f"{env}, 100k steps" for env in sorted(ENVS)]
+    title = fig._suptitle.get_text()
+    assert "mujoco" in title and "ppo 3" in title and "(seeds 1–3)" in title and "mean ± SE over seeds" in title
+    assert "trailing mean over 5 evaluations (bins of 20000 steps)" in title
     colours = {}
     for ax, env in zip(fig.axes, sorted(ENVS)):
         assert [line.get_label() for line in ax.lines] == list(EXPS)
@@ -289,13 +292,14 @@ def test_png_and_figure(sweep, outputs):
             colours.setdefault(exp, line.get_color())
             assert line.get_color() == colours[exp]
     assert colours["ppo"] != colours["ppo_plus"]
-    # four envs: a 2 x 3 grid whose two spare cells are removed, window 2 against a hand-computed curve
+    # four envs: a 2 x 2 grid, window 2 against a hand-computed curve
     four = {
         (env, "x", 1): pr.Run(pr.RunName(env, "x", 1, 1), None, np.array(PLUS_STEPS), SHAPE)
         for env in ("A-v0", "B-v0", "C-v0", "D-v0")
     }
     fig = pr.plot("four", four, 20000, 2, KEY)
-    assert [ax.get_title() for ax in fig.axes] == ["A-v0", "B-v0", "C-v0", "D-v0"]
+    assert [ax.get_title() for ax in fig.axes] == [f"{e}-v0, 100k steps" for e in "ABCD"]
+    assert fig.axes[0].get_gridspec().get_geometry() == (2, 2)
     np.testing.assert_allclose(fig.axes[3].lines[0].get_ydata(), [1.0, 2.0, 3.5, 5.0, 4.0])
 
 
@@ -414,7 +418,7 @@ def test_labelled_sweeps_share_one_figure(compared):
     out, _, fig = compared
     with open(out / "cmp.png", "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
-    assert [ax.get_title() for ax in fig.axes] == sorted(ENVS)
+    assert [ax.get_title() for ax in fig.axes] == [f"{env}, 100k steps" for env in sorted(ENVS)]
     assert fig._suptitle.get_text().startswith("cmp:") and "v1 3, v2 3" in fig._suptitle.get_text()
     assert [t.get_text() for t in fig.legends[0].get_texts()] == list(LABELS)
     for ax, env in zip(fig.axes, sorted(ENVS)):
@@ -496,6 +500,9 @@ def test_a_dir_with_an_equals_sign(tmp_path, monkeypatch, capsys):
         (["a={tmp}", "--name", "../x", "--out-dir", "{tmp}"], "--name '../x' must be"),
         (["a={tmp}/nope", "--name", "x", "--out-dir", "{tmp}"], "nope does not exist"),
         (["a={tmp}", "--name", "x", "--out-dir", "{tmp}"], "no runs with 'eval/episodic_return'"),
+        (["{tmp}", "--compare", "ppo", "ppo"], "--compare needs two different configs"),
+        (["{tmp}", "--compare", "ppo", "sac", "--key", "charts/episodic_return"], "--compare: no runs of sac in"),
+        (["{tmp}", "--last", "0"], "--last must be at least 1"),
     ],
 )
 def test_one_line_errors(tmp_path, flags, message):
@@ -623,3 +630,178 @@ def test_markers_on_lines_of_at_most_20_points():
     assert few.get_marker() == "o" and many.get_marker() == "None"
     assert pr.MARKER_MAX_POINTS == 20
     pr.plt.close(fig)
+
+
+# ---------------------------------------------------------------- Figure 4's panel order, budgets and grid
+def test_env_order_is_figure_4s_then_the_rest_sorted():
+    envs = [
+        "dm_control/dog-run-v0",
+        "Humanoid-v5",
+        "Ant-v5",
+        "Swimmer-v5",
+        "HalfCheetah-v4",
+        "Walker2d-v5",
+        "Hopper-v5",
+    ]
+    assert pr.env_order(envs) == [
+        "Hopper-v5",
+        "Walker2d-v5",
+        "HalfCheetah-v4",
+        "Ant-v5",
+        "Humanoid-v5",
+        "Swimmer-v5",
+        "dm_control/dog-run-v0",
+    ]
+    assert pr.env_order(["B-v0", "A-v0", "A-v0"]) == ["A-v0", "B-v0"]  # no MuJoCo task: sorted, as before
+    assert pr.env_order(["HumanoidStandup-v5", "Humanoid-v5"]) == ["Humanoid-v5", "HumanoidStandup-v5"]
+
+
+def test_fmt_steps():
+    assert [pr.fmt_steps(n) for n in (1_000_000, 5_000_000, 2_500_000, 200_000, 100_000, 98_304)] == [
+        "1M",
+        "5M",
+        "2.5M",
+        "200k",
+        "100k",
+        "98,304",
+    ]
+
+
+def test_budgets_come_from_the_markers_else_the_last_step(tmp_path):
+    """A marker's --total-timesteps is the budget (Humanoid here: 1M, though its runs logged up to 100k); an env
+    whose markers have none gets its runs' largest logged step (PPO's 98304 and PPO+'s 100000: 100000)."""
+    d = tmp_path / "mix"
+    for env, exp, steps in (
+        ("Humanoid-v5", "ppo_plus", PLUS_STEPS),
+        ("Hopper-v5", "ppo_plus", PLUS_STEPS),
+        ("Hopper-v5", "ppo", PPO_STEPS),
+    ):
+        write_run(d / "runs", f"{env}__{exp}__1__1", steps, [1.0] * 5)
+        (d / "logs" / exp).mkdir(parents=True, exist_ok=True)
+        cmd = "python ppo_plus_continuous.py --env-id Humanoid-v5 --total-timesteps 1000000 --no-progress-bar\n"
+        (d / "logs" / exp / f"{env}__1.done").write_text(cmd if env == "Humanoid-v5" else "cmd\n")
+    assert pr.marker_budget(d / "logs" / "ppo_plus" / "Humanoid-v5__1.done") == 1_000_000
+    assert pr.marker_budget(d / "logs" / "ppo" / "Hopper-v5__1.done") is None
+    assert pr.marker_budget(d / "logs" / "ppo" / "nope.done") is None
+    fig = main_figure([str(d), "--out-dir", str(tmp_path), "--resamples", "100"])
+    assert [ax.get_title() for ax in fig.axes] == ["Hopper-v5, 100k steps", "Humanoid-v5, 1M steps"]
+    pr.plt.close(fig)
+
+
+def test_five_mujoco_envs_go_in_3_rows_of_2_in_the_papers_order_with_the_legend_in_the_sixth_cell():
+    envs = ("Humanoid-v5", "Ant-v5", "HalfCheetah-v5", "Walker2d-v5", "Hopper-v5")
+    runs = {
+        (env, exp, 1): pr.Run(pr.RunName(env, exp, 1, 1), None, np.array(PLUS_STEPS), SHAPE)
+        for env in envs
+        for exp in EXPS
+    }
+    fig = pr.plot("five", runs, 20000, 5, KEY)
+    titles = [ax.get_title().split(",")[0] for ax in fig.axes]
+    assert titles == ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5", "Humanoid-v5"]
+    assert fig.axes[0].get_gridspec().get_geometry() == (3, 2)
+    assert fig.get_size_inches()[0] == pytest.approx(10.0)  # 2 columns: the width the README already shows well
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == list(EXPS)
+    # the legend sits in the sixth cell, right of Humanoid's panel and below Ant's
+    box = legend.get_window_extent(fig.canvas.get_renderer()).transformed(fig.transFigure.inverted())
+    humanoid, ant = fig.axes[4].get_position(), fig.axes[3].get_position()
+    assert box.x0 > humanoid.x1 and box.y1 < ant.y0
+    pr.plt.close(fig)
+    assert [pr.grid(n) for n in range(1, 9)] == [(1, 1), (1, 2), (1, 3), (2, 2), (3, 2), (3, 2), (4, 2), (4, 2)]
+
+
+# ---------------------------------------------------------------- --compare: Welch and bootstrap intervals
+def test_welch_interval_by_hand():
+    """a = 1, 2, 3 (mean 2, s^2 1), b = 4, 6, 8 (mean 6, s^2 4): SE^2 = 1/3 + 4/3 = 5/3,
+    df = (5/3)^2 / ((1/3)^2 / 2 + (4/3)^2 / 2) = 50/17, the interval -4 -/+ t(0.975, 50/17) * sqrt(5/3)."""
+    diff, low, high, df, half = pr.welch_interval([1.0, 2.0, 3.0], [4.0, 6.0, 8.0])
+    assert diff == -4.0 and df == pytest.approx(50 / 17)
+    assert half == pytest.approx(scipy.stats.t.ppf(0.975, 50 / 17) * math.sqrt(5 / 3))
+    assert (low, high) == pytest.approx((-4.0 - half, -4.0 + half))
+    assert half == pytest.approx(4.1554, abs=1e-4)  # t(0.975, 2.94) = 3.2188 (df 3: 3.182, df 2: 4.303) * 1.2910
+    # scipy's Welch test gives the same interval and df
+    res = scipy.stats.ttest_ind([1.0, 2.0, 3.0], [4.0, 6.0, 8.0], equal_var=False)
+    assert res.df == pytest.approx(df) and tuple(res.confidence_interval(0.95)) == pytest.approx((low, high))
+    # unequal sizes, against scipy
+    a, b = [3.0, 9.0, 4.0, 7.0], [1.0, 2.5]
+    diff, low, high, df, _ = pr.welch_interval(a, b, level=0.9)
+    res = scipy.stats.ttest_ind(a, b, equal_var=False)
+    assert diff == pytest.approx(np.mean(a) - np.mean(b)) and df == pytest.approx(res.df)
+    assert tuple(res.confidence_interval(0.9)) == pytest.approx((low, high))
+    # no spread on either side: the point; fewer than 2 values a side: refused
+    assert pr.welch_interval([2.0, 2.0], [1.0, 1.0])[:3] == (1.0, 1.0, 1.0)
+    with pytest.raises(ValueError):
+        pr.welch_interval([1.0], [1.0, 2.0])
+
+
+def test_welch_threshold_of_the_docs_hopper_claim():
+    """docs/ppo_plus_evidence.md: Hopper-v5 at 1M, the last-5 means of 3 seeds a side (docs/results.md's table). The
+    smallest gap these seeds detect at 95% is t * SE, about 1370, not 2 * SE, about 970."""
+    plus, ppo = [2294.5, 3380.6, 2801.3], [3465.4, 3409.0, 2321.2]
+    diff, low, high, df, half = pr.welch_interval(plus, ppo)
+    se = math.sqrt(np.var(plus, ddof=1) / 3 + np.var(ppo, ddof=1) / 3)
+    assert diff == pytest.approx(-239.7, abs=0.05) and se == pytest.approx(486.9, abs=0.05)
+    assert df == pytest.approx(3.888, abs=1e-3) and half == pytest.approx(1367.4, abs=0.1)
+    assert low < 0 < high
+
+
+def test_bootstrap_interval_by_hand():
+    """a = 5, 5, 5 against b = 1, 2, 3: a resampled difference is 5 - (mean of 3 draws from b); that mean is 1 or 3
+    with probability 1/27 (3.7%) each, more than 2.5%, so the percentile interval is [5 - 3, 5 - 1] = [2, 4]. Welch's
+    for the same samples (df 2) is far wider: with 3 seeds the bootstrap is too narrow."""
+    low, high = pr.bootstrap_interval([5.0, 5.0, 5.0], [1.0, 2.0, 3.0], resamples=10000, seed=0)
+    assert (low, high) == pytest.approx((2.0, 4.0))
+    _, wlow, whigh, df, half = pr.welch_interval([5.0, 5.0, 5.0], [1.0, 2.0, 3.0])
+    assert df == pytest.approx(2.0) and half == pytest.approx(scipy.stats.t.ppf(0.975, 2) / math.sqrt(3))
+    assert wlow < low and whigh > high
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(10, 2, 5), rng.normal(7, 1, 4)
+    once = pr.bootstrap_interval(a, b, resamples=2000, seed=3)
+    assert once == pr.bootstrap_interval(a, b, resamples=2000, seed=3)  # seeded
+    assert once[0] < a.mean() - b.mean() < once[1]
+    assert pr.bootstrap_interval([1.0, 1.0], [2.0, 2.0]) == (None, None)
+    assert pr.bootstrap_interval([1.0], [2.0, 3.0]) == (None, None)
+
+
+def test_last_means():
+    runs = {
+        ("A-v0", "x", s): pr.Run(pr.RunName("A-v0", "x", s, 1), None, np.arange(1, 8) * 1000, np.arange(7.0) + s)
+        for s in (2, 1)
+    }
+    np.testing.assert_allclose(pr.last_means(runs, "A-v0", "x", 5), [5.0, 6.0])  # seed 1: mean of 3..7 = 5
+    np.testing.assert_allclose(pr.last_means(runs, "A-v0", "x", 100), [4.0, 5.0])  # fewer values: all of them
+    assert len(pr.last_means(runs, "A-v0", "y")) == 0
+
+
+def test_compare_prints_welch_and_bootstrap_per_env_and_writes_nothing(sweep, tmp_path, capsys):
+    """The sweep fixture: each seed's last 5 values average scale * mean(SHAPE) + scale / 10 * seed (+ scale / 2 for
+    ppo_plus): ppo_plus - ppo = scale / 2 on each seed, both sides' seed scores scale / 10 apart (s^2 = (scale/10)^2),
+    so SE = scale / 10 * sqrt(2 / 3), df = 4; Hopper: 50 -/+ t(0.975, 4) * 8.165 = [27.33, 72.67]."""
+    out = tmp_path / "none"
+    assert pr.main([str(sweep), "--compare", "ppo_plus", "ppo", "--out-dir", str(out), "--resamples", "2000"]) == []
+    assert not out.exists()
+    text = capsys.readouterr().out
+    assert text.startswith("# mujoco: ppo_plus − ppo, each seed's mean of its last 5 evaluations")
+    cells = table_cells(text, "| env |")
+    assert [row for row, col in cells if col == "df"] == ["Hopper-v5", "dm_control_dog-run-v0"]
+    for env in ENVS:
+        s = SCALE[env]
+        half = scipy.stats.t.ppf(0.975, 4) * s / 10 * math.sqrt(2 / 3)
+        assert cells[(env, "ppo_plus − ppo")] == f"{s / 2:.1f}" and cells[(env, "df")] == "4.00"
+        assert cells[(env, "Welch 95% CI")] == f"[{s / 2 - half:.1f}, {s / 2 + half:.1f}]"
+        assert cells[(env, "t·SE")] == f"{half:.1f}" and cells[(env, "CI excludes 0")] == "yes, ppo_plus above"
+        plus = s * SHAPE.mean() + s / 10 * np.array(SEEDS) + s / 2
+        assert cells[(env, "ppo_plus: mean ± SE (seeds)")] == f"{plus.mean():.1f} ± {s / 10 / math.sqrt(3):.1f} (3)"
+        low, high = map(
+            float, re.fullmatch(r"\[(\S+), (\S+)\]", cells[(env, "bootstrap 95% CI (information only)")]).groups()
+        )
+        assert s / 2 - half < low < s / 2 < high < s / 2 + half
+    assert cells[("Hopper-v5", "Welch 95% CI")] == "[27.3, 72.7]"
+    assert "for information only" in text and "Welch–Satterthwaite" in text
+    # the other way round: the interval flips, and --last 1 uses the final values only
+    pr.main([str(sweep), "--compare", "ppo", "ppo_plus", "--last", "1", "--resamples", "100"])
+    cells = table_cells(capsys.readouterr().out, "| env |")
+    assert (
+        cells[("Hopper-v5", "ppo − ppo_plus")] == "-50.0" and cells[("Hopper-v5", "CI excludes 0")] == "yes, ppo below"
+    )
+    assert cells[("Hopper-v5", "ppo: mean ± SE (seeds)")] == "220.0 ± 5.8 (3)"  # the final values 210, 220, 230
