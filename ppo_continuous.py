@@ -39,6 +39,8 @@ class Args:
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
     """if toggled, cuda will be used when it is available"""
+    threads: Optional[int] = None
+    """the number of torch CPU threads; by default torch's own choice (one per core)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases"""
     wandb_project_name: str = "ppo-plus"
@@ -139,11 +141,14 @@ def parse_args(argv=None) -> Args:
 def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is built."""
     problems = [
+        (args.seed < 0, "--seed must be non-negative"),
+        (args.threads is not None and args.threads < 1, "--threads must be at least 1"),
+        (args.num_envs < 1 or args.num_steps < 1, "--num-envs and --num-steps must be positive"),
         (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
         (args.num_steps % max(args.num_envs, 1) != 0, "--num-steps must be divisible by --num-envs"),
         (
-            args.minibatch_size < 1 or args.num_minibatches < 1 or args.num_envs < 1,
-            "--minibatch-size, --num-minibatches and --num-envs must be positive",
+            args.minibatch_size < 1 or args.num_minibatches < 1,
+            "--minibatch-size and --num-minibatches must be positive",
         ),
         (
             args.minibatch_size * args.num_minibatches != args.num_steps,
@@ -152,17 +157,20 @@ def check_args(args: Args) -> None:
         ),
         (args.update_epochs < 1, "--update-epochs must be at least 1"),
         (
-            args.norm_adv and args.minibatch_size < 2,
-            "--norm-adv needs --minibatch-size 2 or more (the std of one sample)",
-        ),
-        (
             not (args.learning_rate > 0 and args.max_grad_norm > 0),
             "--learning-rate and --max-grad-norm must be positive",
         ),
         (args.hidden_size < 1, "--hidden-size must be positive"),
         (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
         (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
-        (args.clip_coef <= 0, "--clip-coef must be positive"),
+        (not args.clip_coef > 0, "--clip-coef must be positive"),
+        (
+            args.norm_adv and args.minibatch_size < 2,
+            "--norm-adv needs --minibatch-size 2 or more (the std of one sample)",
+        ),
+        (args.ent_coef < 0, "--ent-coef must be non-negative"),
+        (not args.vf_coef > 0, "--vf-coef must be positive"),
+        (args.target_kl is not None and not args.target_kl > 0, "--target-kl must be positive"),
         (args.eval_every < 1 or args.eval_episodes < 1, "--eval-every and --eval-episodes must be positive"),
         (args.checkpoint_every < 0, "--checkpoint-every must be non-negative (0: no periodic checkpoints)"),
     ]
@@ -251,6 +259,12 @@ class Normalizer:
         scaled = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
         return np.clip(scaled, -self.clip_obs, self.clip_obs).astype(np.float32)
 
+    def reset_observation(self, obs: np.ndarray) -> np.ndarray:
+        """The envs were reset (a new run, or a resumed one whose envs could not be restored): no discounted return
+        so far; the reset observation [N, obs_dim] is added to the statistics and returned normalised."""
+        self.returns[:] = 0.0
+        return self.observation(obs, update=True)
+
     def reward(self, reward: np.ndarray, dones: np.ndarray) -> np.ndarray:
         """The training reward of one vector step [N]; always updates the return statistics."""
         if not self.norm_reward:
@@ -317,40 +331,43 @@ class Actor(nn.Module):
         mean = self.mean(obs)
         return mean, self.log_std.expand_as(mean)
 
-    def env_action(self, x: np.ndarray) -> np.ndarray:
-        """The policy's action (the unbounded sample, NumPy: PPO acts with numpy_forward) -> clipped into the Box."""
-        return np.clip(x, self.action_low, self.action_high)
-
     def box_units(self, x: torch.Tensor) -> torch.Tensor:
         """The policy's action in the Box's normalised units, where the Box is [-1, 1] (Fig. 2b's unit)."""
         low, high = (torch.as_tensor(b, device=x.device) for b in (self.action_low, self.action_high))
         return (2.0 * x - (high + low)) / (high - low)
 
 
-def numpy_forward(net: nn.Sequential):
-    """A NumPy snapshot of an mlp() for batch-1 acting: the same function, with none of torch's per-module
-    call overhead (measured: a 64x64 actor step 6 us instead of 27 us)."""
+def to_numpy(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy().copy()
 
-    def layer_norm(x, weight, bias, eps):
-        centred = x - x.mean(-1, keepdims=True)
-        return centred / np.sqrt((centred * centred).mean(-1, keepdims=True) + eps) * weight + bias
 
-    ops = []
-    for layer in net:
-        params = [p.detach().cpu().numpy().copy() for p in layer.parameters()]
-        if isinstance(layer, nn.Linear):
-            ops.append(lambda x, w=params[0].T.copy(), b=params[1]: x @ w + b)
-        elif isinstance(layer, nn.LayerNorm):
-            ops.append(lambda x, w=params[0], b=params[1], eps=layer.eps: layer_norm(x, w, b, eps))
-        else:
-            ops.append(np.tanh)
+class NumpyActor:
+    """A NumPy snapshot of the actor for acting one env step at a time: the same function (float32, np.tanh).
+    Speed: 4-5% of a PPO+ update (docs/results.md#ppo-speed-devices)."""
 
-    def forward(x: np.ndarray) -> np.ndarray:
-        for op in ops:
-            x = op(x)
-        return x
+    def __init__(self, actor: Actor):
+        # nn.Linear's [out, in] weight transposed once (the only 2-d parameter), so that a layer is x @ w + b
+        self.layers = [
+            (type(layer), [to_numpy(p.T if p.dim() == 2 else p) for p in layer.parameters()]) for layer in actor.mean
+        ]
+        self.log_std, self.low, self.high = to_numpy(actor.log_std), actor.action_low, actor.action_high
 
-    return forward
+    def __call__(self, obs: np.ndarray) -> tuple:
+        """[N, obs] -> mean [N, act], log_std (broadcasting to it)."""
+        x = obs.astype(np.float32)
+        for kind, params in self.layers:
+            if kind is nn.Linear:
+                x = x @ params[0] + params[1]
+            elif kind is nn.LayerNorm:
+                centred = x - x.mean(-1, keepdims=True)
+                x = centred / np.sqrt((centred * centred).mean(-1, keepdims=True) + 1e-5) * params[0] + params[1]
+            else:
+                x = np.tanh(x)
+        return x, self.log_std
+
+    def env_action(self, x: np.ndarray) -> np.ndarray:
+        """The policy's action (the unbounded sample) -> clipped into the Box (CleanRL's ClipAction)."""
+        return np.clip(x, self.low, self.high)
 
 
 class Critic(nn.Module):
@@ -450,13 +467,10 @@ def out_of_bounds(x: torch.Tensor) -> tuple:
 
 # ---------------------------------------------------------------- acting, collecting, evaluating
 def collect_rollout(envs, actor, normalizer: Normalizer, next_obs: np.ndarray, steps_per_env: int, device):
-    """One rollout of [T, N, ...] tensors: obs (normalised), u (the unclipped Gaussian samples), rewards
-    (normalised), next_obs (the normalised s'_t: the true final observation where an episode ended, normalised
-    with the statistics of the observation it replaces), terminations, dones. next_obs comes in and goes out
-    normalised. Also returns (return, length, env steps into the rollout) of every episode that ended, in raw
-    rewards. With SAME_STEP autoreset each stored transition is a real env step.
-    Only the mean network runs per step, as a NumPy snapshot, with the noise drawn up front; values and
-    log-probs of the whole batch are computed afterwards in one pass (the same numbers, far fewer calls)."""
+    """Returns the on-policy batch D as [T, N, ...] tensors, the observation to continue from, and (return,
+    length, env steps into the rollout) of every episode that ended, in raw rewards. With SAME_STEP autoreset each
+    stored transition is a real env step, and s' is the true final observation where an episode ended. obs,
+    next_obs and rewards are normalised (a final observation with the statistics of the one it replaces)."""
     n = envs.num_envs
     obs_dim, act_dim = next_obs.shape[1], envs.single_action_space.shape[0]
     D = {
@@ -467,14 +481,13 @@ def collect_rollout(envs, actor, normalizer: Normalizer, next_obs: np.ndarray, s
         "terminations": np.zeros((steps_per_env, n), np.float32),
         "dones": np.zeros((steps_per_env, n), np.float32),
     }
-    policy_mean = numpy_forward(actor.mean)
-    with torch.no_grad():
+    episodes, policy = [], NumpyActor(actor)
+    with torch.no_grad():  # torch's RNG, drawn up front
         noise = (actor.log_std.exp() * torch.randn(steps_per_env, n, act_dim, device=device)).cpu().numpy()
-    episodes = []
     for t in range(steps_per_env):
-        D["obs"][t] = next_obs
-        D["u"][t] = u = policy_mean(next_obs) + noise[t]
-        raw_obs, reward, terminated, truncated, infos = envs.step(actor.env_action(u))
+        mean, _ = policy(next_obs)
+        D["obs"][t], D["u"][t] = next_obs, mean + noise[t]  # u ~ N(mean, std)
+        raw_obs, reward, terminated, truncated, infos = envs.step(policy.env_action(D["u"][t]))
         done = terminated | truncated
         D["rewards"][t] = normalizer.reward(reward, done)
         D["terminations"][t], D["dones"][t] = terminated, done
@@ -493,12 +506,12 @@ EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with tr
 def evaluate(actor, normalizer: Normalizer, eval_env, episodes: int, seed: int) -> list:
     """Deterministic evaluation, action = mean clipped to the Box, observations normalised with frozen statistics;
     episode i starts from reset(seed=seed + 10000 + i)."""
-    policy_mean, returns = numpy_forward(actor.mean), []
+    policy, returns = NumpyActor(actor), []
     for i in range(episodes):
         obs, _ = eval_env.reset(seed=seed + EVAL_SEED_OFFSET + i)
         done, total = False, 0.0
         while not done:
-            action = actor.env_action(policy_mean(normalizer.observation(obs[None], update=False))[0])
+            action = policy.env_action(policy(normalizer.observation(obs[None], update=False))[0])[0]
             obs, reward, terminated, truncated, _ = eval_env.step(action)
             total += float(reward)
             done = terminated or truncated
@@ -553,12 +566,9 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
     agent = build(args, envs.single_observation_space.shape[0], envs.single_action_space, device)
     actor, critic, optimizer, normalizer = agent.actor, agent.critic, agent.optimizer, agent.normalizer
     next_obs, _ = envs.reset(seed=args.seed)
-    next_obs = normalizer.observation(next_obs, update=True)
-    # on resume all restored: the networks, Adam, the normaliser's statistics and returns, the normalised next_obs
+    # on resume all restored: the networks, Adam, the normaliser's statistics and returns, the normalised next_obs;
+    # where the envs start from a reset instead, run.start hands the reset observation to the normaliser
     next_obs = run.start(envs, eval_env, next_obs, {"agent": agent})
-    if not run.envs_restored:  # reset instead: a raw observation, no discounted return so far
-        next_obs = normalizer.observation(next_obs, update=True)
-        normalizer.returns[:] = 0.0
     steps_per_env, num_iterations = args.num_steps // args.num_envs, args.total_timesteps // args.num_steps
 
     for iteration in run.iterations(num_iterations, args.num_steps):
@@ -636,6 +646,8 @@ def main(argv=None):
     if args.resume:
         args, *resume = load_resume(args.resume, argv)
     check_args(args)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if args.eval_checkpoint:
         agent, saved = load_checkpoint(args.eval_checkpoint, device)
@@ -683,11 +695,12 @@ class Run:
         self.last_return, self.wandb_id, self.last = float("nan"), None, False
 
     def start(self, envs, eval_env, next_obs: np.ndarray, state: dict) -> np.ndarray:
-        """Takes the envs, the observation to act from and `state`, the algorithm's stateful objects by name (build()'s
+        """Takes the envs, their reset observation and `state`, the algorithm's stateful objects by name (build()'s
         agent, buffers, dicts of its own counters). On resume restores each of them, the envs, the counters and the RNGs
-        from the checkpoint; envs_restored is False where the envs were reset instead (not MuJoCo). Opens wandb and the
-        writer. Returns the observation to act from."""
-        self.envs, self.eval_env, self.state, self.envs_restored, elapsed = envs, eval_env, state, True, 0.0
+        from the checkpoint. Where the envs start from a reset (a new run, or a resumed one whose envs cannot be
+        restored: not MuJoCo), each object of `state` with a reset_observation() (a normaliser) first maps the reset
+        observation. Opens wandb and the writer. Returns the observation to act from."""
+        self.envs, self.eval_env, self.state, elapsed, reset = envs, eval_env, state, 0.0, True
         if self.ckpt:  # the RNGs last, after build() drew from them
             missing = [name for name in state if name not in self.ckpt]
             if missing:
@@ -696,12 +709,15 @@ class Run:
             for name, obj in state.items():
                 set_state(obj, self.ckpt[name])
             next_obs = set_vector_env_state(envs, self.ckpt["envs"])
-            self.envs_restored = all("mujoco" in env for env in self.ckpt["envs"]["envs"])
+            reset = not all("mujoco" in env for env in self.ckpt["envs"]["envs"])
             for k in RUN_COUNTERS:
                 setattr(self, k, self.ckpt[k])
             elapsed = self.ckpt["elapsed"]
             set_rng_states(self.ckpt["rng"])
             print(f"resuming {self.dir} at step {self.global_step}", flush=True)
+        for obj in (o for v in state.values() for o in (vars(v).values() if isinstance(v, SimpleNamespace) else [v])):
+            if reset and hasattr(obj, "reset_observation"):
+                next_obs = obj.reset_observation(next_obs)
         args = self.args
         if args.track:
             import wandb

@@ -41,6 +41,8 @@ class Args:
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
     """if toggled, cuda will be used when it is available"""
+    threads: Optional[int] = None
+    """the number of torch CPU threads; by default torch's own choice (one per core)"""
     compile: bool = False
     """torch.compile the critic loss and the soft values: faster updates after ~20 s of compiling at each start"""
     track: bool = False
@@ -84,7 +86,7 @@ class Args:
     min_critic_minibatches: int = 100
     """the critic takes at least this many minibatches per epoch, with replacement while B is small (authors' code)"""
     clip_coef: float = 0.25
-    """the PPO surrogate clipping coefficient"""
+    """the surrogate clipping coefficient"""
     max_grad_norm: float = 0.5
     """the maximum norm of the actor's gradient"""
     buffer_size: int = 50000
@@ -122,34 +124,37 @@ class Args:
 def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is built."""
     problems = [
-        (
-            args.minibatch_size < 1 or args.num_envs < 1 or args.num_steps < 1,
-            "--minibatch-size, --num-envs and --num-steps must be positive",
-        ),
+        (args.seed < 0, "--seed must be non-negative"),
+        (args.threads is not None and args.threads < 1, "--threads must be at least 1"),
+        (args.num_envs < 1 or args.num_steps < 1, "--num-envs and --num-steps must be positive"),
         (args.total_timesteps < args.num_steps, "--total-timesteps must be at least --num-steps"),
         (args.num_steps % max(args.num_envs, 1) != 0, "--num-steps must be divisible by --num-envs"),
+        (args.minibatch_size < 1, "--minibatch-size must be positive"),
         (
             args.num_steps % max(args.minibatch_size, 1) != 0,
             f"--num-steps {args.num_steps} is not divisible into minibatches of --minibatch-size {args.minibatch_size}",
         ),
+        (args.update_epochs < 1, "--update-epochs must be at least 1"),
+        (
+            not (args.learning_rate > 0 and args.max_grad_norm > 0),
+            "--learning-rate and --max-grad-norm must be positive",
+        ),
+        (args.hidden_size < 1, "--hidden-size must be positive"),
+        (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
+        (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
+        (not args.clip_coef > 0, "--clip-coef must be positive"),
         (
             args.buffer_size < args.num_steps,
             f"--buffer-size {args.buffer_size} must hold at least one rollout (--num-steps {args.num_steps})",
         ),
         (args.num_critics < 1, "--num-critics must be at least 1"),
-        (args.hidden_size < 1, "--hidden-size must be positive"),
-        (
-            not (args.learning_rate > 0 and args.max_grad_norm > 0),
-            "--learning-rate and --max-grad-norm must be positive",
-        ),
         (args.min_target and args.num_critics < 2, "--min-target needs --num-critics 2 or more"),
         (args.num_action_samples < 1, "--num-action-samples must be at least 1"),
-        (args.update_epochs < 1, "--update-epochs must be at least 1"),
         (args.min_critic_minibatches < 0, "--min-critic-minibatches must be non-negative"),
-        (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
-        (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
         (args.alpha is not None and not args.entropy, "--alpha and --no-entropy contradict each other"),
         (args.alpha is not None and args.alpha < 0, "--alpha must be non-negative"),
+        (not args.alpha_min > 0, "--alpha-min must be positive (the tuned temperature is clamped at its log)"),
+        (not math.isfinite(args.target_entropy_scale), "--target-entropy-scale must be finite"),
         (args.eval_every < 1 or args.eval_episodes < 1, "--eval-every and --eval-episodes must be positive"),
         (args.checkpoint_every < 0, "--checkpoint-every must be non-negative (0: no periodic checkpoints)"),
     ]
@@ -205,12 +210,10 @@ class BatchedLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = x.expand(len(self.weight), *x.shape[-2:])
+        # speed: one addmm per network for one output column, 6-8% of an update (docs/results.md#ppo-speed-devices)
         if self.weight.shape[-1] == 1 and x.device.type == "cpu":
-            # speed: a critic's output layer as one addmm per network, as CPU bmm is slow with one output column
-            # ([2, 250, 256] x [2, 256, 1]: 181 against 38 us; [2, 5000, 256], the soft values': 3.6 against 0.48 ms;
-            # an Ant critic step 1.07x, a Hopper one 0.99x, the soft values 1.04-1.07x)
             return torch.stack([torch.addmm(b, xi, w) for xi, w, b in zip(x, self.weight, self.bias)])
-        # the bias added inside the matmul (speed: 7% of a layer's matmul+add at [2, 250, 256] on CPU)
+        # speed: the bias inside the matmul, 2-9% of an update (docs/results.md#ppo-speed-devices)
         return torch.baddbmm(self.bias, x, self.weight)
 
 
@@ -227,15 +230,11 @@ class BatchedLayerNorm(nn.Module):
 
 
 class Tanh(nn.Module):
-    """tanh(x) = 2 sigmoid(2x) - 1: the same function, within 2e-7 of float64's tanh in float32 (torch's own is within
-    4e-8). Speed: torch's CPU tanh (Sleef's 1-ulp one) takes 2.1x as long forward (449 against 217 us on [2, 250,
-    256]), and forward and backward 1.1x; the soft values and the critics' targets only run forward."""
+    """tanh(x) = 2 sigmoid(2x) - 1, within 2e-7 of float64's tanh in float32.
+    Speed: 12-14% of an update (docs/results.md#ppo-speed-devices)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if torch.compiler.is_compiling():
-            # --compile: torch.tanh, which compiled() has inductor write (on CPU, in its vectorised loops) as this same
-            # 2 / (1 + exp(-2x)) - 1, keeps tanh's backward, 1 - y^2 from the saved output; the sigmoid form's makes
-            # inductor recompute exp in the backward (speed: a Hopper critic step 1.07x)
+        if torch.compiler.is_compiling():  # inductor writes torch.tanh as the same form, with tanh's backward
             return torch.tanh(x)
         return torch.sigmoid(2.0 * x) * 2.0 - 1.0
 
@@ -299,9 +298,8 @@ def to_numpy(t: torch.Tensor) -> np.ndarray:
 
 
 class NumpyActor:
-    """A NumPy snapshot of the actor for acting one env step at a time: the same function (float32, np.tanh) with
-    none of torch's per-op overhead. Speed: a rollout step, env included, 0.37 ms instead of 0.65 on Hopper-v5 and
-    0.56 instead of 0.80 on Ant-v5 (benchmarks/ppo_plus_speed.py, docs/results.md)."""
+    """A NumPy snapshot of the actor for acting one env step at a time: the same function (float32, np.tanh).
+    Speed: 4-5% of a PPO+ update (docs/results.md#ppo-speed-devices)."""
 
     def __init__(self, actor: Actor):
         self.layers = [(type(layer), [to_numpy(p[0]) for p in layer.parameters()]) for layer in actor.net]
@@ -311,7 +309,7 @@ class NumpyActor:
         )
 
     def __call__(self, obs: np.ndarray) -> tuple:
-        """[N, obs] -> mean, log_std, each [N, act]."""
+        """[N, obs] -> mean [N, act], log_std (broadcasting to it)."""
         x = obs.astype(np.float32)
         for kind, params in self.layers:
             if kind is BatchedLinear:
@@ -324,9 +322,12 @@ class NumpyActor:
         mean, log_std = np.split(x, 2, axis=-1)
         return mean, np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
-    def env_action(self, u: np.ndarray) -> np.ndarray:
-        """Actor.env_action(Actor.squash(u))."""
-        return np.clip(self.bias + self.scale * (np.tanh(u) if self.bounded else u), self.low, self.high)
+    def squash(self, u: np.ndarray) -> np.ndarray:
+        return np.tanh(u) if self.bounded else u
+
+    def env_action(self, x: np.ndarray) -> np.ndarray:
+        """Actor.env_action: the policy's action x -> the env's."""
+        return np.clip(self.bias + self.scale * x, self.low, self.high)
 
 
 class Critics(nn.Module):
@@ -387,7 +388,8 @@ def soft_value(critics, actor, obs, alpha, num_samples: int) -> torch.Tensor:
 
 
 def soft_values(critics, actor, obs, alpha, num_samples: int, chunk: int = 500, value_fn=soft_value) -> torch.Tensor:
-    """soft_value over `chunk` states at a time (along obs's first dim): measured 3x faster on CPU than one pass."""
+    """soft_value over `chunk` states at a time (along obs's first dim).
+    Speed: 5-26% of an update (docs/results.md#ppo-speed-devices)."""
     return torch.cat([value_fn(critics, actor, part, alpha, num_samples) for part in obs.split(chunk)])
 
 
@@ -513,9 +515,8 @@ class ReplayBuffer:
 # ---------------------------------------------------------------- the update's two passes
 def critic_pass(agent, buffer, minibatches, alpha, args) -> tuple:
     """Algorithm 1 lines 11-15: one critic step on each minibatch of B. Returns the last step's loss and Q(s, a)."""
-    batch = buffer.get(minibatches)  # speed: one gather per field for the pass, [n, minibatch, ...], not n per field
-    for k in range(len(minibatches)):
-        minibatch = tuple(field[k] for field in batch)
+    for idx in minibatches:
+        minibatch = buffer.get(idx)
         qf_loss, q_values = agent.critic_loss(agent.critics, agent.actor, minibatch, args.gamma, alpha, args.min_target)
         agent.critic_optimizer.zero_grad(set_to_none=True)
         qf_loss.backward()
@@ -523,7 +524,7 @@ def critic_pass(agent, buffer, minibatches, alpha, args) -> tuple:
     return qf_loss, q_values
 
 
-def actor_pass(agent, D: dict, advantages, target_entropy: float, args) -> dict:
+def actor_pass(agent, D: dict, advantages, args) -> dict:
     """Algorithm 1 lines 16-21 on the flat rollout D: one shuffled pass of minibatches, not draws from U(D).
     Departure: no gamma_t weight in the objective of line 20 (as PPO implementations generally). After each actor
     step, one temperature step of SAC's loss (§4.4) on a fresh sample's entropy, not in Algorithm 1. Returns the last
@@ -544,7 +545,7 @@ def actor_pass(agent, D: dict, advantages, target_entropy: float, args) -> dict:
             entropy = -actor.log_prob(mean, log_std, u_fresh).mean()
         losses = {"policy_loss": pg_loss, "approx_kl": approx_kl, "clipfrac": clipfrac, "entropy": entropy}
         if agent.alpha_optimizer is not None:
-            alpha_loss = log_alpha * (entropy - target_entropy)
+            alpha_loss = log_alpha * (entropy - agent.target_entropy)
             agent.alpha_optimizer.zero_grad(set_to_none=True)
             alpha_loss.backward()
             agent.alpha_optimizer.step()
@@ -574,7 +575,7 @@ def collect_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, devic
     for t in range(steps_per_env):
         mean, log_std = policy(next_obs)
         D["obs"][t], D["u"][t] = next_obs, mean + np.exp(log_std) * noise[t]  # u ~ N(mean, std)
-        next_obs, reward, terminated, truncated, infos = envs.step(policy.env_action(D["u"][t]))
+        next_obs, reward, terminated, truncated, infos = envs.step(policy.env_action(policy.squash(D["u"][t])))
         D["rewards"][t], D["terminations"][t], D["dones"][t] = reward, terminated, terminated | truncated
         D["next_obs"][t] = next_obs
         if "_final_obs" in infos:
@@ -599,7 +600,7 @@ def evaluate(actor, eval_env, episodes: int, seed: int) -> list:
         obs, _ = eval_env.reset(seed=seed + EVAL_SEED_OFFSET + i)
         done, total = False, 0.0
         while not done:
-            action = policy.env_action(policy(obs[None])[0])[0]
+            action = policy.env_action(policy.squash(policy(obs[None])[0]))[0]
             obs, reward, terminated, truncated, _ = eval_env.step(action)
             total += float(reward)
             done = terminated or truncated
@@ -615,12 +616,9 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
 
 
 def compiled(fns: tuple, device) -> tuple:
-    """--compile: each of fns through torch.compile, whose inductor fuses the elementwise work between the matmuls
-    (LayerNorm, tanh, the targets, the loss and their backward) into a few loops. Speed on CPU at one thread
-    (docs/results.md, "PPO+ speed: the output layer and --compile's tanh"): a Hopper-v5 update 1.53-1.59x the code
-    before issue 26 in the same run (eager: 1.12-1.30x) on two 2-core VMs, after ~23 s of compiling at each start.
-    fallback_random keeps torch's own random draws, so a compiled run departs from an eager one by rounding only.
-    CPU inductor needs a C++ compiler: without one, fns stay eager, with one warning line."""
+    """--compile: fns through torch.compile (inductor fuses the elementwise work between the matmuls), ~23 s at each
+    start (speed: docs/results.md#ppo-against-the-authors-code); torch's own draws, so a compiled run departs from an
+    eager one by rounding only. CPU inductor needs a C++ compiler: without one, fns stay eager, with one warning."""
     from torch._inductor import cpp_builder
 
     if torch.device(device).type == "cpu":
@@ -652,6 +650,7 @@ def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> Sim
         actor=actor,
         critics=critics,
         log_alpha=log_alpha,
+        target_entropy=-args.target_entropy_scale * act_dim,
         actor_optimizer=optim.Adam(actor.parameters(), lr=args.learning_rate, betas=(0.9, 0.999), **fused),
         critic_optimizer=optim.Adam(critics.parameters(), lr=args.learning_rate, betas=(0.9, 0.999), **fused),
         alpha_optimizer=optim.Adam([log_alpha], lr=args.learning_rate) if tuned else None,  # None: not tuned
@@ -684,7 +683,6 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     agent = build(args, obs_dim, envs.single_action_space, device)
     actor, critics, log_alpha = agent.actor, agent.critics, agent.log_alpha
-    target_entropy = -args.target_entropy_scale * act_dim
     buffer = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
     next_obs, _ = envs.reset(seed=args.seed)
     next_obs = run.start(envs, eval_env, next_obs, {"agent": agent, "buffer": buffer})  # on resume: all restored
@@ -724,7 +722,7 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
             # ---- actor pass over D (Algorithm 1 lines 16-21) with the temperature's steps; actor_pass says where
             # it departs from Algorithm 1
             with run.timed("actor"):
-                actor_out = actor_pass(agent, flat, advantages, target_entropy, args)
+                actor_out = actor_pass(agent, flat, advantages, args)
 
         # ---- how well the critics fit D after the last critic pass: Q-bar(s_t, a_t) against the soft return
         # G_t = r_t - alpha log pi_t + gamma (1 - term_t) G_{t+1}, bootstrapped from V at cuts (soft GAE at lam = 1)
@@ -763,6 +761,8 @@ def main(argv=None):
     if args.resume:
         args, *resume = load_resume(args.resume, argv)
     check_args(args)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if args.eval_checkpoint:
         agent, saved = load_checkpoint(args.eval_checkpoint, device)
@@ -810,11 +810,12 @@ class Run:
         self.last_return, self.wandb_id, self.last = float("nan"), None, False
 
     def start(self, envs, eval_env, next_obs: np.ndarray, state: dict) -> np.ndarray:
-        """Takes the envs, the observation to act from and `state`, the algorithm's stateful objects by name (build()'s
+        """Takes the envs, their reset observation and `state`, the algorithm's stateful objects by name (build()'s
         agent, buffers, dicts of its own counters). On resume restores each of them, the envs, the counters and the RNGs
-        from the checkpoint; envs_restored is False where the envs were reset instead (not MuJoCo). Opens wandb and the
-        writer. Returns the observation to act from."""
-        self.envs, self.eval_env, self.state, self.envs_restored, elapsed = envs, eval_env, state, True, 0.0
+        from the checkpoint. Where the envs start from a reset (a new run, or a resumed one whose envs cannot be
+        restored: not MuJoCo), each object of `state` with a reset_observation() (a normaliser) first maps the reset
+        observation. Opens wandb and the writer. Returns the observation to act from."""
+        self.envs, self.eval_env, self.state, elapsed, reset = envs, eval_env, state, 0.0, True
         if self.ckpt:  # the RNGs last, after build() drew from them
             missing = [name for name in state if name not in self.ckpt]
             if missing:
@@ -823,12 +824,15 @@ class Run:
             for name, obj in state.items():
                 set_state(obj, self.ckpt[name])
             next_obs = set_vector_env_state(envs, self.ckpt["envs"])
-            self.envs_restored = all("mujoco" in env for env in self.ckpt["envs"]["envs"])
+            reset = not all("mujoco" in env for env in self.ckpt["envs"]["envs"])
             for k in RUN_COUNTERS:
                 setattr(self, k, self.ckpt[k])
             elapsed = self.ckpt["elapsed"]
             set_rng_states(self.ckpt["rng"])
             print(f"resuming {self.dir} at step {self.global_step}", flush=True)
+        for obj in (o for v in state.values() for o in (vars(v).values() if isinstance(v, SimpleNamespace) else [v])):
+            if reset and hasattr(obj, "reset_observation"):
+                next_obs = obj.reset_observation(next_obs)
         args = self.args
         if args.track:
             import wandb

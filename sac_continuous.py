@@ -106,6 +106,8 @@ class Args:
 def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is built."""
     problems = [
+        (args.seed < 0, "--seed must be non-negative"),
+        (args.threads is not None and args.threads < 1, "--threads must be at least 1"),
         (args.num_envs < 1 or args.batch_size < 1, "--num-envs and --batch-size must be positive"),
         # updates start once the env steps before a vector step, iteration * num_envs, exceed --learning-starts
         (
@@ -126,8 +128,9 @@ def check_args(args: Args) -> None:
         ),
         (not 0.0 < args.tau <= 1.0, "--tau must lie in (0, 1]"),
         (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
+        (not (args.policy_lr > 0 and args.q_lr > 0), "--policy-lr and --q-lr must be positive"),
         (args.alpha < 0, "--alpha must be non-negative"),
-        (args.threads is not None and args.threads < 1, "--threads must be at least 1"),
+        (not math.isfinite(args.target_entropy_scale), "--target-entropy-scale must be finite"),
         (
             args.eval_every < 1 or args.eval_episodes < 1 or args.log_every < 1,
             "--eval-every, --eval-episodes and --log-every must be positive",
@@ -212,7 +215,7 @@ class Actor(nn.Module):
 
     def sample_from(self, mean: torch.Tensor, log_std: torch.Tensor):
         u = mean + log_std.exp() * torch.randn_like(mean)
-        return u, policy_log_prob(mean, log_std, u, self.action_scale)
+        return u, env_action_log_prob(mean, log_std, u, self.action_scale)
 
     def squash(self, u: torch.Tensor) -> torch.Tensor:
         return torch.tanh(u)
@@ -263,7 +266,7 @@ class Critics(nn.Module):
 LOG2 = math.log(2.0)
 
 
-def policy_log_prob(mean, log_std, u, action_scale) -> torch.Tensor:
+def env_action_log_prob(mean, log_std, u, action_scale) -> torch.Tensor:
     """log pi(a|s) of a = bias + scale * tanh(u), u ~ N(mean, std) (SAC's "enforcing action bounds", Haarnoja et
     al. 2018a, appendix C): log N(u; mean, std) - sum log(1 - tanh(u)^2) - sum log(scale). The Jacobian term uses
     the stable identity log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)); CleanRL's log(scale (1 - a^2) + 1e-6)
@@ -314,7 +317,7 @@ def update(agent: SimpleNamespace, batch, update_policy: bool, update_target: bo
             # made before log pi (CleanRL's order): autograd then sums dJ_pi/du's four terms in CleanRL's order
             u = mean + log_std.exp() * torch.randn_like(mean)
             pi = actor.env_action(actor.squash(u))
-            log_pi = policy_log_prob(mean, log_std, u, actor.action_scale)
+            log_pi = env_action_log_prob(mean, log_std, u, actor.action_scale)
             actor_loss = (agent.alpha * log_pi - critics(obs, pi).min(0).values).mean()
             agent.actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
@@ -436,7 +439,7 @@ def env_step(envs, buffer: ReplayBuffer, obs: np.ndarray, actions: np.ndarray):
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with training (as PPO+)
 
 
-def evaluate(actor, eval_env, episodes: int, seed: int, device) -> list:
+def evaluate(actor, eval_env, episodes: int, seed: int) -> list:
     """Deterministic evaluation, action tanh(mean) rescaled; episode i starts from reset(seed=seed + 10000 + i)."""
     returns = []
     for i in range(episodes):
@@ -444,7 +447,8 @@ def evaluate(actor, eval_env, episodes: int, seed: int, device) -> list:
         done, total = False, 0.0
         while not done:
             with torch.inference_mode():
-                action = actor.deterministic(torch.as_tensor(obs, device=device).unsqueeze(0))[0].cpu().numpy()
+                obs = torch.as_tensor(obs, device=actor.action_scale.device).unsqueeze(0)
+                action = actor.deterministic(obs)[0].cpu().numpy()
             obs, reward, terminated, truncated, _ = eval_env.step(action)
             total += float(reward)
             done = terminated or truncated
@@ -549,7 +553,7 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
         if iteration % args.log_every == 0 or run.last:
             sps = sps_after_warmup(warmup, iteration * args.num_envs, run.elapsed())
             run.log({**(loss_scalars(losses, agent.alpha) if iteration % args.log_every == 0 else {}), **sps})
-        run.evaluate(lambda: evaluate(actor, eval_env, args.eval_episodes, args.seed, device))
+        run.evaluate(lambda: evaluate(actor, eval_env, args.eval_episodes, args.seed))
         run.end_iteration(next_obs)
 
     model = {name: getattr(agent, name).state_dict() for name in ("actor", "critics", "target_critics")}
@@ -568,9 +572,9 @@ def main(argv=None):
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if args.eval_checkpoint:
         agent, saved = load_checkpoint(args.eval_checkpoint, device)
-        returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed, device)
+        returns = evaluate(agent.actor, make_env(saved.env_id), args.eval_episodes, args.seed)
         print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
-        return SimpleNamespace(eval_returns=returns)
+        return SimpleNamespace(eval_returns=returns, agent=agent)
     with stop_signals() as stop:
         return train(args, device, resume, stop)
 
@@ -612,11 +616,12 @@ class Run:
         self.last_return, self.wandb_id, self.last = float("nan"), None, False
 
     def start(self, envs, eval_env, next_obs: np.ndarray, state: dict) -> np.ndarray:
-        """Takes the envs, the observation to act from and `state`, the algorithm's stateful objects by name (build()'s
+        """Takes the envs, their reset observation and `state`, the algorithm's stateful objects by name (build()'s
         agent, buffers, dicts of its own counters). On resume restores each of them, the envs, the counters and the RNGs
-        from the checkpoint; envs_restored is False where the envs were reset instead (not MuJoCo). Opens wandb and the
-        writer. Returns the observation to act from."""
-        self.envs, self.eval_env, self.state, self.envs_restored, elapsed = envs, eval_env, state, True, 0.0
+        from the checkpoint. Where the envs start from a reset (a new run, or a resumed one whose envs cannot be
+        restored: not MuJoCo), each object of `state` with a reset_observation() (a normaliser) first maps the reset
+        observation. Opens wandb and the writer. Returns the observation to act from."""
+        self.envs, self.eval_env, self.state, elapsed, reset = envs, eval_env, state, 0.0, True
         if self.ckpt:  # the RNGs last, after build() drew from them
             missing = [name for name in state if name not in self.ckpt]
             if missing:
@@ -625,12 +630,15 @@ class Run:
             for name, obj in state.items():
                 set_state(obj, self.ckpt[name])
             next_obs = set_vector_env_state(envs, self.ckpt["envs"])
-            self.envs_restored = all("mujoco" in env for env in self.ckpt["envs"]["envs"])
+            reset = not all("mujoco" in env for env in self.ckpt["envs"]["envs"])
             for k in RUN_COUNTERS:
                 setattr(self, k, self.ckpt[k])
             elapsed = self.ckpt["elapsed"]
             set_rng_states(self.ckpt["rng"])
             print(f"resuming {self.dir} at step {self.global_step}", flush=True)
+        for obj in (o for v in state.values() for o in (vars(v).values() if isinstance(v, SimpleNamespace) else [v])):
+            if reset and hasattr(obj, "reset_observation"):
+                next_obs = obj.reset_observation(next_obs)
         args = self.args
         if args.track:
             import wandb

@@ -44,6 +44,8 @@ class Args:
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
     """if toggled, cuda will be used when it is available"""
+    threads: Optional[int] = None
+    """the number of torch CPU threads; by default torch's own choice (one per core)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases"""
     wandb_project_name: str = "ppo-plus"
@@ -172,6 +174,8 @@ def parse_args(argv=None) -> Args:
 def check_args(args: Args) -> None:
     """Refuses flag values that cannot work, with one line each, before anything is built."""
     problems = [
+        (args.seed < 0, "--seed must be non-negative"),
+        (args.threads is not None and args.threads < 1, "--threads must be at least 1"),
         (
             args.num_envs < 1 or args.minibatch_size < 1 or args.num_steps < 1,
             "--num-envs, --minibatch-size and --num-steps must be positive",
@@ -200,6 +204,7 @@ def check_args(args: Args) -> None:
         (not 0.0 <= args.gae_lambda <= 1.0, "--gae-lambda must lie in [0, 1]"),
         (not 0.0 <= args.gamma < 1.0, "--gamma must lie in [0, 1)"),
         (args.hidden_size < 1, "--hidden-size must be positive"),
+        (not math.isfinite(args.log_std_init), "--log-std-init must be finite"),
         (not (args.clip_obs > 0 and args.clip_reward > 0), "--clip-obs and --clip-reward must be positive"),
         (args.eval_every < 1 or args.eval_episodes < 1, "--eval-every and --eval-episodes must be positive"),
         (args.checkpoint_every < 0, "--checkpoint-every must be non-negative (0: no periodic checkpoints)"),
@@ -291,6 +296,12 @@ class Normalizer:
         scaled = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
         return np.clip(scaled, -self.clip_obs, self.clip_obs).astype(np.float32)
 
+    def reset_observation(self, obs: np.ndarray) -> np.ndarray:
+        """The envs were reset (a new run, or a resumed one whose envs could not be restored): no discounted return
+        so far; the reset observation [N, obs_dim] is added to the statistics and returned normalised."""
+        self.returns[:] = 0.0
+        return self.observation(obs, update=True)
+
     def reward(self, reward: np.ndarray, dones: np.ndarray) -> np.ndarray:
         """The training reward of one vector step [N]; always updates the return statistics."""
         if not self.norm_reward:
@@ -302,25 +313,25 @@ class Normalizer:
         return scaled.astype(np.float32)
 
     def state_dict(self) -> dict:
-        """The statistics and each env's discounted return as float64 tensors (copies), the counts as Python floats:
-        plain data, which torch.load(weights_only=True) takes back bit for bit."""
-        state = {
-            f"{name}_{field}": (float(value) if field == "count" else torch.tensor(np.asarray(value, np.float64)))
+        """The running statistics and each env's discounted return as float64 tensors (copies), the counts as
+        Python floats: a --save-model file and a checkpoint load with weights_only=True."""
+        return {
+            f"{name}_{field}": float(value) if field == "count" else torch.tensor(np.asarray(value, np.float64))
             for name in ("obs_rms", "ret_rms")
-            for field, value in vars(getattr(self, name)).items()
-        }
-        return state | {"returns": torch.tensor(self.returns)}
+            for field in ("mean", "var", "count")
+            for value in [getattr(getattr(self, name), field)]
+        } | {"returns": torch.tensor(np.asarray(self.returns, np.float64))}
 
     def load_state_dict(self, state: dict) -> None:
-        def array(value):  # a tensor, on whatever device the file was mapped to
-            return np.array(value.cpu().numpy(), dtype=np.float64)
+        def array(value: torch.Tensor) -> np.ndarray:  # on any device, as map_location put it
+            return value.detach().cpu().numpy().astype(np.float64)
 
         for key, value in state.items():
             if key == "returns":
                 self.returns = array(value)
             else:
                 name, field = key.rsplit("_", 1)
-                setattr(getattr(self, name), field, array(value) if field != "count" else float(value))
+                setattr(getattr(self, name), field, float(value) if field == "count" else array(value))
 
 
 # ---------------------------------------------------------------- networks
@@ -497,6 +508,14 @@ def trpo_step(
     return info | dict(steps=line_search_steps)
 
 
+def policy_step(actor: Actor, batch: dict, args: Args) -> dict:
+    """A trust-region step (eqs. 3-4) on a batch of the rollout (obs, u, logp and advantages, these normalised
+    first under --norm-adv): trpo_step()'s info."""
+    advantages = normalized(batch["advantages"]) if args.norm_adv else batch["advantages"]
+    trust_region = (args.target_kl, args.cg_damping, args.cg_iters, args.line_search_steps, args.line_search_shrink)
+    return trpo_step(actor, batch["obs"], batch["u"], batch["logp"], advantages, *trust_region)
+
+
 def bootstrap_values(value_fn, obs, next_obs, terminations, dones):
     """V(s_t) and V(s'_t) over a [T, N] rollout, s'_t the true next observation. Inside an episode s'_t is s_{t+1},
     so V(s'_t) = V(s_{t+1}) is reused; it is evaluated apart only where the rollout is cut: on truncation (from the
@@ -509,17 +528,24 @@ def bootstrap_values(value_fn, obs, next_obs, terminations, dones):
     return values, next_values
 
 
-def gae(rewards, values, next_values, terminations, dones, gamma: float, lam: float) -> torch.Tensor:
-    """GAE (Schulman et al. 2016) over [T, N] tensors: delta_t = r_t + gamma (1 - term_t) V(s'_t) - V(s_t) and
-    A_t = delta_t + gamma lam (1 - done_t) A_{t+1}, with nothing continued past the rollout's last step."""
-    deltas = (rewards + gamma * (1.0 - terminations) * next_values - values).cpu().numpy()
+def gae(rewards, values, next_values, terminations, dones, gamma: float, lam: float):
+    """GAE-lambda (Schulman et al. 2015b) over a rollout of [T, N] tensors; returns (advantages, returns).
+
+    next_values = V(s'_t): V(s_{t+1}) inside an episode, V(true final observation) where the episode was
+    truncated, V(next observation) at the rollout's last step. delta_t = r_t + gamma (1 - term_t) V(s'_t) - V(s_t),
+    A_t = delta_t + gamma lam (1 - done_t) A_{t+1}: a termination does not bootstrap, a truncation does, and no
+    advantage flows across an episode end or past the rollout's cut. returns = A + V, the critic's target."""
+    deltas = rewards + gamma * (1.0 - terminations) * next_values - values
+    # the backward recursion runs in NumPy: thousands of tiny torch ops would cost more than the update
+    deltas_np = deltas.cpu().numpy()
     decay = (gamma * lam * (1.0 - dones)).cpu().numpy()
-    advantages = np.zeros_like(deltas)
-    running = np.zeros_like(deltas[0])
-    for t in reversed(range(len(deltas))):  # in NumPy: thousands of tiny torch ops would cost more
-        running = deltas[t] + decay[t] * running
+    advantages = np.zeros_like(deltas_np)
+    running = np.zeros_like(deltas_np[0])
+    for t in reversed(range(len(deltas_np))):
+        running = deltas_np[t] + decay[t] * running
         advantages[t] = running
-    return torch.as_tensor(advantages, device=rewards.device)
+    advantages = torch.as_tensor(advantages, device=rewards.device)
+    return advantages, advantages + values
 
 
 def normalized(x: torch.Tensor) -> torch.Tensor:
@@ -587,7 +613,7 @@ def collect_rollout(envs, actor: Actor, normalizer: Normalizer, next_obs: np.nda
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with training
 
 
-def evaluate(actor: Actor, normalizer: Normalizer, eval_env, episodes: int, seed: int, device) -> list:
+def evaluate(actor: Actor, normalizer: Normalizer, eval_env, episodes: int, seed: int) -> list:
     """Deterministic evaluation, action = the mean clipped and rescaled, observations normalised with frozen statistics;
     episode i starts from reset(seed=seed + 10000 + i)."""
     returns = []
@@ -596,7 +622,8 @@ def evaluate(actor: Actor, normalizer: Normalizer, eval_env, episodes: int, seed
         done, total = False, 0.0
         while not done:
             with torch.inference_mode():
-                mean, _ = actor(torch.as_tensor(normalizer.observation(obs, update=False), device=device))
+                obs = torch.as_tensor(normalizer.observation(obs, update=False), device=actor.action_scale.device)
+                mean, _ = actor(obs)
                 action = actor.env_action(mean).cpu().numpy()
             obs, reward, terminated, truncated, _ = eval_env.step(action)
             total += float(reward)
@@ -654,14 +681,10 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
     actor, critic, critic_optimizer, normalizer = agent.actor, agent.critic, agent.critic_optimizer, agent.normalizer
     counts = {"rejected_updates": 0}  # the trust-region steps whose line search kept no step, over the run
     next_obs, _ = envs.reset(seed=args.seed)
-    next_obs = normalizer.observation(next_obs, update=True)
-    # on resume all restored: the networks, Adam, the normaliser's statistics and returns, the normalised next_obs
+    # on resume all restored: the networks, Adam, the normaliser's statistics and returns, the normalised next_obs;
+    # where the envs start from a reset instead, run.start hands the reset observation to the normaliser
     next_obs = run.start(envs, eval_env, next_obs, {"agent": agent, "counts": counts})
-    if not run.envs_restored:  # reset instead: a raw observation, no discounted return so far
-        next_obs = normalizer.observation(next_obs, update=True)
-        normalizer.returns[:] = 0.0
     steps_per_env, num_iterations = args.num_steps // args.num_envs, args.total_timesteps // args.num_steps
-    trust_region = (args.target_kl, args.cg_damping, args.cg_iters, args.line_search_steps, args.line_search_shrink)
 
     for iteration in run.iterations(num_iterations, args.num_steps):
         if args.anneal_lr:  # linearly to 0 over the run (PR L263-266)
@@ -675,31 +698,23 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
         # ---- advantages from the value network that collected the rollout (as sb3: policy step first, then critic)
         with run.timed("advantage"), torch.no_grad():
             values, next_values = bootstrap_values(critic, D["obs"], D["next_obs"], D["terminations"], D["dones"])
-            advantages = gae(
+            advantages, returns = gae(
                 D["rewards"], values, next_values, D["terminations"], D["dones"], args.gamma, args.gae_lambda
             )
-            returns = (advantages + values).reshape(-1)
         flat = {k: D[k].reshape(args.num_steps, *D[k].shape[2:]) for k in ("obs", "u", "logp")}
-        adv = advantages.reshape(-1)
+        flat["advantages"], returns = advantages.reshape(-1), returns.reshape(-1)
         infos = []  # trpo_step()'s info of each trust-region step of this update
-
-        def policy_step(idx=None) -> bool:
-            """A trust-region step (eqs. 3-4) on the rollout, or on its minibatch idx; True: the approx KL is over."""
-            batch = [flat[k] if idx is None else flat[k][idx] for k in ("obs", "u", "logp")]
-            a = adv if idx is None else adv[idx]
-            infos.append(trpo_step(actor, *batch, normalized(a) if args.norm_adv else a, *trust_region))
-            return args.kl_early_stop and infos[-1]["approx_kl"] > args.target_kl
 
         # ---- the policy step on the whole rollout, then the value network on the GAE returns (sb3); or, with
         # --policy-per-minibatch, a policy step after each of the value network's minibatch steps (the PR)
         with run.timed("actor"):
             if not args.policy_per_minibatch:
-                policy_step()
+                infos.append(policy_step(actor, flat, args))
         # the value network: Adam on the MSE to the GAE returns A_t + V(s_t), --vf-epochs shuffled passes of
         # minibatches (sb3's critic update). With --policy-per-minibatch the actor's trust-region steps run in here,
-        # one after each minibatch's Adam step (the PR's loop, L347-386), and so are timed as "critic"
-        with run.timed("critic"):
-            value_loss, value_steps = torch.zeros((), device=device), 0
+        # one after each minibatch's Adam step (the PR's loop, L347-386), and the phase is timed as "critic_actor"
+        with run.timed("critic_actor" if args.policy_per_minibatch else "critic"):
+            value_loss, value_steps, kl_over = torch.zeros((), device=device), 0, False
             for _ in range(args.vf_epochs):
                 perm = torch.randperm(args.num_steps, device=device)
                 for start in range(0, args.num_steps, args.minibatch_size):
@@ -712,7 +727,9 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
                     critic_optimizer.step()
                     value_loss += loss.detach()
                     value_steps += 1
-                    kl_over = args.policy_per_minibatch and policy_step(idx)
+                    if args.policy_per_minibatch:
+                        infos.append(policy_step(actor, {k: v[idx] for k, v in flat.items()}, args))
+                        kl_over = args.kl_early_stop and infos[-1]["approx_kl"] > args.target_kl
                 if kl_over:  # an epoch's last minibatch had approx KL > --target-kl: no further epoch (L388-390)
                     break
         info = {k: float(np.mean([i[k] for i in infos])) for k in infos[0]}  # the mean over this update's steps
@@ -741,7 +758,7 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
                 "losses/advantage_std": advantages.std().item(),
             }
         )
-        run.evaluate(lambda: evaluate(actor, normalizer, eval_env, args.eval_episodes, args.seed, device))
+        run.evaluate(lambda: evaluate(actor, normalizer, eval_env, args.eval_episodes, args.seed))
         run.end_iteration(next_obs)
 
     return run.finish(
@@ -754,10 +771,12 @@ def main(argv=None):
     if args.resume:  # the run's stored args as they are (its preset applied when it started), not parse_args'
         args, *resume = load_resume(args.resume, argv)
     check_args(args)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if args.eval_checkpoint:
         agent, saved = load_checkpoint(args.eval_checkpoint, device)
-        returns = evaluate(agent.actor, agent.normalizer, make_env(saved.env_id), args.eval_episodes, args.seed, device)
+        returns = evaluate(agent.actor, agent.normalizer, make_env(saved.env_id), args.eval_episodes, args.seed)
         print(f"eval/episodic_return={np.mean(returns):.6f} std={np.std(returns):.6f} episodes={len(returns)}")
         return SimpleNamespace(eval_returns=returns, agent=agent)
     with stop_signals() as stop:
@@ -801,11 +820,12 @@ class Run:
         self.last_return, self.wandb_id, self.last = float("nan"), None, False
 
     def start(self, envs, eval_env, next_obs: np.ndarray, state: dict) -> np.ndarray:
-        """Takes the envs, the observation to act from and `state`, the algorithm's stateful objects by name (build()'s
+        """Takes the envs, their reset observation and `state`, the algorithm's stateful objects by name (build()'s
         agent, buffers, dicts of its own counters). On resume restores each of them, the envs, the counters and the RNGs
-        from the checkpoint; envs_restored is False where the envs were reset instead (not MuJoCo). Opens wandb and the
-        writer. Returns the observation to act from."""
-        self.envs, self.eval_env, self.state, self.envs_restored, elapsed = envs, eval_env, state, True, 0.0
+        from the checkpoint. Where the envs start from a reset (a new run, or a resumed one whose envs cannot be
+        restored: not MuJoCo), each object of `state` with a reset_observation() (a normaliser) first maps the reset
+        observation. Opens wandb and the writer. Returns the observation to act from."""
+        self.envs, self.eval_env, self.state, elapsed, reset = envs, eval_env, state, 0.0, True
         if self.ckpt:  # the RNGs last, after build() drew from them
             missing = [name for name in state if name not in self.ckpt]
             if missing:
@@ -814,12 +834,15 @@ class Run:
             for name, obj in state.items():
                 set_state(obj, self.ckpt[name])
             next_obs = set_vector_env_state(envs, self.ckpt["envs"])
-            self.envs_restored = all("mujoco" in env for env in self.ckpt["envs"]["envs"])
+            reset = not all("mujoco" in env for env in self.ckpt["envs"]["envs"])
             for k in RUN_COUNTERS:
                 setattr(self, k, self.ckpt[k])
             elapsed = self.ckpt["elapsed"]
             set_rng_states(self.ckpt["rng"])
             print(f"resuming {self.dir} at step {self.global_step}", flush=True)
+        for obj in (o for v in state.values() for o in (vars(v).values() if isinstance(v, SimpleNamespace) else [v])):
+            if reset and hasattr(obj, "reset_observation"):
+                next_obs = obj.reset_observation(next_obs)
         args = self.args
         if args.track:
             import wandb

@@ -16,6 +16,11 @@ actor pass (the advantages' other work, Q(s_t, a_t) and the GAE recursion, is le
     python benchmarks/ppo_plus_speed.py --envs Ant-v5 --profile  # and the op table of each phase
     python benchmarks/ppo_plus_speed.py --cuda                   # on the GPU (a matmul floor from CUDA's timings)
     python benchmarks/ppo_plus_speed.py --compile                # the current code with ppo_plus's --compile
+    python benchmarks/ppo_plus_speed.py --plain tanh             # what one speed device buys: the current code
+                                                                 # against itself with that device's plain code
+
+--plain NAME [NAME ...] replaces the reference with the current code in which each named speed device is its plain
+version (PLAIN below; the same parameters), so the speed-up column is what those devices buy.
 """
 
 import os
@@ -58,6 +63,9 @@ class BenchArgs:
     """the current code with --compile (its compile time is printed apart; the reference stays eager)"""
     seed: int = 1
     """seed of the random data and of both variants"""
+    plain: Tuple[str, ...] = ()
+    """speed devices (one-column, baddbmm, tanh, numpy-actor, chunk) switched to their plain code in the
+    reference, which is then the current code otherwise (default: the reference is the code of 4aeb773)"""
 
 
 # ---------------------------------------------------------------- the reference: the code before issue 26 (4aeb773)
@@ -159,6 +167,60 @@ def reference_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, dev
     return batch, next_obs, episodes
 
 
+# ---------------------------------------------------------------- --plain: each speed device's plain version
+class PlainOneColumn(ppo.BatchedLinear):
+    """BatchedLinear without its one-column branch: every layer one baddbmm."""
+
+    def forward(self, x):
+        return torch.baddbmm(self.bias, x.expand(len(self.weight), *x.shape[-2:]), self.weight)
+
+
+class PlainBias(ppo.BatchedLinear):
+    """BatchedLinear with the bias added after the matmul (its one-column branch kept)."""
+
+    def forward(self, x):
+        if self.weight.shape[-1] == 1 and x.device.type == "cpu":
+            return super().forward(x)
+        return torch.matmul(x.expand(len(self.weight), *x.shape[-2:]), self.weight) + self.bias
+
+
+class TorchPolicy:
+    """NumpyActor's interface on the torch actor itself: one torch forward per env step."""
+
+    def __init__(self, actor):
+        self.actor = actor
+
+    @torch.inference_mode()
+    def __call__(self, obs):
+        mean, log_std = self.actor(torch.as_tensor(obs, dtype=torch.float32))
+        return mean.numpy(), log_std.numpy()
+
+    @torch.inference_mode()
+    def squash(self, u):
+        return self.actor.squash(torch.as_tensor(u)).numpy()
+
+    @torch.inference_mode()
+    def env_action(self, x):
+        return self.actor.env_action(torch.as_tensor(x)).numpy()
+
+
+PLAIN = ("one-column", "baddbmm", "tanh", "numpy-actor", "chunk")
+
+
+def as_plain(agent, plain: tuple):
+    """The networks' devices among `plain` replaced by their plain code (the same parameters)."""
+    linear = {("one-column", "baddbmm"): ReferenceBatchedLinear, ("one-column",): PlainOneColumn}
+    linear[("baddbmm",)] = PlainBias
+    chosen = linear.get(tuple(d for d in ("one-column", "baddbmm") if d in plain))
+    for net in (agent.actor.net, agent.critics.net):
+        for i, layer in enumerate(net):
+            if isinstance(layer, ppo.Tanh) and "tanh" in plain:
+                net[i] = torch.nn.Tanh()
+            elif isinstance(layer, ppo.BatchedLinear) and chosen:
+                layer.__class__ = chosen
+    return agent
+
+
 # ---------------------------------------------------------------- the phases, each as (reference, current)
 def phases(env_id: str, bench: BenchArgs, device) -> dict:
     """name -> (work done per call, {variant: a callable doing one call of the phase})."""
@@ -170,7 +232,7 @@ def phases(env_id: str, bench: BenchArgs, device) -> dict:
     agents = {v: ppo.build(a, obs_dim, envs.single_action_space, device) for v, a in variant_args.items()}
     agents["current"].actor.load_state_dict(agents["reference"].actor.state_dict())
     agents["current"].critics.load_state_dict(agents["reference"].critics.state_dict())
-    as_reference(agents["reference"])
+    as_plain(agents["reference"], bench.plain) if bench.plain else as_reference(agents["reference"])
     n = args.buffer_size
     buffer = ppo.ReplayBuffer(n, obs_dim, act_dim, device)
     buffer.add(torch.randn(n, obs_dim, device=device), torch.rand(n, act_dim, device=device) * 2 - 1,
@@ -193,8 +255,10 @@ def phases(env_id: str, bench: BenchArgs, device) -> dict:
 
     def advantage(variant):
         fn = reference_soft_values
-        if variant == "current":
+        if variant == "current" or bench.plain:
             fn = partial(ppo.soft_values, value_fn=agents[variant].soft_value)
+        if variant == "reference" and "chunk" in bench.plain:
+            fn = partial(fn, chunk=args.num_steps)  # one pass over all states
 
         def soft_v(obs):
             return fn(agents[variant].critics, agents[variant].actor, obs, alpha, args.num_action_samples)
@@ -203,14 +267,26 @@ def phases(env_id: str, bench: BenchArgs, device) -> dict:
             ppo.bootstrap_values(soft_v, D["obs"].unsqueeze(1), D["next_obs"], D["terminations"], D["dones"])
 
     def rollout(variant):
-        fn = reference_rollout if variant == "reference" else ppo.collect_rollout
-        _, obs0[variant], _ = fn(envs, agents[variant].actor, obs0[variant], bench.rollout_steps, device)
+        fn = reference_rollout if variant == "reference" and not bench.plain else ppo.collect_rollout
+        numpy_actor = ppo.NumpyActor
+        if variant == "reference" and "numpy-actor" in bench.plain:
+            ppo.NumpyActor = TorchPolicy
+        # the NumPy actor dispatches on the current layer classes: it acts for the plain linear and tanh devices
+        # from the current actor, whose parameters are the same
+        numpy_acts = bench.plain and "numpy-actor" not in bench.plain
+        actor = agents["current" if numpy_acts else variant].actor
+        try:
+            _, obs0[variant], _ = fn(envs, actor, obs0[variant], bench.rollout_steps, device)
+        finally:
+            ppo.NumpyActor = numpy_actor
+
+    reference_critic = ppo.critic_pass if bench.plain else reference_critic_pass
 
     return {
         "critic": (
             len(minibatches),
             {
-                "reference": lambda: reference_critic_pass(agents["reference"], buffer, minibatches, alpha, args),
+                "reference": lambda: reference_critic(agents["reference"], buffer, minibatches, alpha, args),
                 "current": lambda: ppo.critic_pass(agents["current"], buffer, minibatches, alpha, args),
             },
         ),
@@ -218,8 +294,12 @@ def phases(env_id: str, bench: BenchArgs, device) -> dict:
         "actor": (
             1,
             {
-                "reference": lambda: reference_actor_pass(agents["reference"], D, advantages, target_entropy, args),
-                "current": lambda: ppo.actor_pass(agents["current"], D, advantages, target_entropy, args),
+                "reference": (
+                    (lambda: ppo.actor_pass(agents["reference"], D, advantages, args))
+                    if bench.plain
+                    else (lambda: reference_actor_pass(agents["reference"], D, advantages, target_entropy, args))
+                ),
+                "current": lambda: ppo.actor_pass(agents["current"], D, advantages, args),
             },
         ),
         "rollout": (bench.rollout_steps, {v: partial_of(rollout, v) for v in agents}),
@@ -281,11 +361,16 @@ def standalone_matmul(name: str, shapes, device):
 
 def main():
     bench = tyro.cli(BenchArgs)
+    unknown = [d for d in bench.plain if d not in PLAIN]
+    if unknown:
+        raise SystemExit(f"error: --plain takes {', '.join(PLAIN)}, not {', '.join(unknown)}")
     torch.set_num_threads(bench.threads)
     device = torch.device("cuda" if bench.cuda else "cpu")
     if bench.cuda and not torch.cuda.is_available():
         raise SystemExit("error: --cuda, but torch sees no GPU")
     print(f"# torch {torch.__version__}, {device}, {bench.threads} thread(s), MKL_CBWR={os.environ['MKL_CBWR']}")
+    if bench.plain:
+        print(f"# reference: the current code with plain {', '.join(bench.plain)}")
     columns = "env, phase, per, reference ms, current ms, speed-up, GFLOP/s ref / cur, floor ms, x floor ref / cur"
     print("| " + " | ".join(columns.split(", ")) + " |\n" + "|---" * 9 + "|")
     for env_id in bench.envs:

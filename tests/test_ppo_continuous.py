@@ -126,17 +126,26 @@ def test_value_loss_clips_around_the_old_values():
 
 
 @pytest.mark.parametrize("layer_norm", [False, True])
-def test_numpy_snapshot_of_the_actor_computes_the_same_mean(layer_norm):
+def test_the_numpy_actor_is_the_torch_actor(layer_norm):
+    """collect_rollout and evaluate act through NumpyActor: its mean and log-std are the torch actor's to float
+    tolerance, and its env action is the sample clipped into the Box."""
     torch.manual_seed(0)
-    net = ppo.mlp(11, 3, 64, layer_norm, out_std=1.0)
-    for m in net:
+    actor = ppo.Actor(11, gym.spaces.Box(-0.4, 0.4, (3,)), 64, layer_norm)
+    torch.nn.init.normal_(actor.log_std)
+    for m in actor.mean:
         if isinstance(m, torch.nn.LayerNorm):  # non-trivial affine parameters
             torch.nn.init.normal_(m.weight)
             torch.nn.init.normal_(m.bias)
     x = np.random.default_rng(0).normal(size=(5, 11)).astype(np.float32)
-    ours = ppo.numpy_forward(net)(x)
-    assert ours.dtype == np.float32
-    np.testing.assert_allclose(ours, net(torch.from_numpy(x)).detach().numpy(), atol=1e-6)
+    policy = ppo.NumpyActor(actor)
+    mean, log_std = policy(x)
+    assert mean.dtype == np.float32 and mean.shape == (5, 3)
+    with torch.no_grad():
+        torch_mean, torch_log_std = actor(torch.from_numpy(x))
+    np.testing.assert_allclose(mean, torch_mean.numpy(), atol=1e-6)
+    np.testing.assert_array_equal(np.broadcast_to(log_std, (5, 3)), torch_log_std.detach().numpy())
+    clipped = policy.env_action(np.array([[1.0, -0.1, -3.0]], np.float32))
+    np.testing.assert_array_equal(clipped, np.array([[0.4, -0.1, -0.4]], np.float32))
 
 
 # ---------------------------------------------------------------- 2. normalisers
@@ -483,8 +492,8 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
         ),
         (["--minibatch-size", "64", "--num-minibatches", "4"], "is not --num-minibatches 4 minibatches"),
         (["--gae-lambda", "1.5"], "--gae-lambda must lie in [0, 1]"),
-        (["--num-minibatches", "0"], "--minibatch-size, --num-minibatches and --num-envs must be positive"),
-        (["--num-envs", "0"], "--minibatch-size, --num-minibatches and --num-envs must be positive"),
+        (["--num-minibatches", "0"], "--minibatch-size and --num-minibatches must be positive"),
+        (["--num-envs", "0"], "--num-envs and --num-steps must be positive"),
         (["--num-steps", "64", "--minibatch-size", "1"], "--norm-adv needs --minibatch-size 2 or more"),
         (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
     ],

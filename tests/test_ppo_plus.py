@@ -219,6 +219,26 @@ def test_lambda_zero_is_eq5_on_fixed_critics():
     torch.testing.assert_close(adv, eq5)
 
 
+def test_policy_loss_is_minus_the_clipped_surrogate_with_no_gradient_where_the_clip_binds():
+    """loss = -mean min(r A, clip(r) A) (Algorithm 1 line 20); d loss / d log pi = -r A / n, 0 where the clip binds."""
+    torch.manual_seed(0)
+    ratio = torch.tensor([0.5, 0.9, 1.1, 1.5] * 2, dtype=torch.float64)  # below, inside, inside, above [0.8, 1.2]
+    adv = torch.tensor([2.0] * 4 + [-3.0] * 4, dtype=torch.float64)
+    oldlogp = torch.randn(8, dtype=torch.float64)
+    newlogp = (oldlogp + ratio.log()).requires_grad_()
+    loss, approx_kl, clipfrac = ppo.ppo_policy_loss(newlogp, oldlogp, adv, 0.2)
+    # min(r A, clip(r) A) by hand: A = 2 takes r A below the range and the clipped 1.2 A above it,
+    # A = -3 takes the clipped 0.8 A below the range and r A above it
+    surrogate = [1.0, 1.8, 2.2, 2.4, -2.4, -2.7, -3.3, -4.5]
+    assert loss.item() == pytest.approx(-sum(surrogate) / 8, rel=1e-12)
+    loss.backward()
+    # d(r A)/d log pi = r A; where the clipped term is the min it is constant in pi: no gradient
+    grad = [-1.0, -1.8, -2.2, 0.0, 0.0, 2.7, 3.3, 4.5]
+    np.testing.assert_allclose(newlogp.grad.numpy(), np.array(grad) / 8, rtol=1e-12, atol=1e-15)
+    assert clipfrac.item() == 0.5
+    assert approx_kl.item() == pytest.approx(((ratio - 1) - ratio.log()).mean().item(), rel=1e-12)
+
+
 @pytest.mark.parametrize("bounded", [True, False])
 def test_the_numpy_actor_is_the_torch_actor(bounded):
     """collect_rollout and evaluate act through NumpyActor: its mean, log-std and env action must be the torch
@@ -238,7 +258,7 @@ def test_the_numpy_actor_is_the_torch_actor(bounded):
     np.testing.assert_allclose(np_mean, mean.numpy(), rtol=1e-5, atol=1e-3)
     np.testing.assert_allclose(np_log_std, log_std.numpy(), rtol=1e-5, atol=1e-3)
     assert (np_log_std == ppo.LOG_STD_MAX).any() and (np_log_std == ppo.LOG_STD_MIN).any()
-    np.testing.assert_allclose(policy.env_action(u.numpy()), action.numpy(), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(policy.env_action(policy.squash(u.numpy())), action.numpy(), rtol=1e-6, atol=1e-6)
 
 
 def test_the_sigmoid_tanh_is_tanh_to_float_tolerance_forward_and_backward():
@@ -322,8 +342,8 @@ needs_cpp = pytest.mark.skipif(not has_cpp_compiler(), reason="--compile on CPU 
 
 @pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=needs_cpp)], ids=["eager", "compile"])
 def test_the_critic_pass_matches_its_reference(compiled):
-    """critic_pass gathers the whole pass at once, and the networks compute tanh as 2 sigmoid(2x) - 1 with the bias
-    inside the matmul; --compile fuses the loss and its backward. Each must match the step-by-step pass on torch's
+    """The networks compute tanh as 2 sigmoid(2x) - 1 with the bias inside the matmul; --compile fuses the loss and
+    its backward. Each must match the step-by-step pass on torch's
     tanh to float tolerance, in each step's loss, the last gradients, the parameters and Adam's state after 5 steps."""
     args = ppo.Args(hidden_size=32, minibatch_size=16, buffer_size=400)
     obs_dim, act_dim = 5, 3
@@ -362,6 +382,40 @@ def test_the_critic_pass_matches_its_reference(compiled):
     adam = [agent.critic_optimizer.state_dict()["state"] for agent in agents]
     torch.testing.assert_close(adam[1], adam[0])
     assert len(adam[0]) == len(list(agents[0].critics.parameters())) and float(adam[0][0]["step"]) == 5
+
+
+def test_the_plain_gather_gives_what_one_gather_per_pass_gave():
+    """critic_pass gathers each minibatch of B as it goes; until issue 34 it gathered the whole pass at once, a speed
+    device that bought nothing (docs/results.md#ppo-speed-devices). The plain code must give that version's pass to
+    float tolerance: the same losses and the same parameters after 5 steps."""
+
+    def one_gather_per_pass(agent, buffer, minibatches, alpha, args):  # the device, as it was
+        batch = buffer.get(minibatches)
+        for k in range(len(minibatches)):
+            minibatch = tuple(field[k] for field in batch)
+            qf_loss, _ = agent.critic_loss(agent.critics, agent.actor, minibatch, args.gamma, alpha, args.min_target)
+            agent.critic_optimizer.zero_grad(set_to_none=True)
+            qf_loss.backward()
+            agent.critic_optimizer.step()
+        return qf_loss
+
+    args = ppo.Args(hidden_size=32, minibatch_size=16, buffer_size=400)
+    agents, buffer = [], ppo.ReplayBuffer(400, 5, 3, "cpu")
+    torch.manual_seed(1)
+    buffer.add(torch.randn(400, 5), torch.rand(400, 3) * 2 - 1, torch.randn(400), torch.randn(400, 5),
+               (torch.rand(400) < 0.1).float())  # fmt: skip
+    for _ in range(2):
+        torch.manual_seed(0)
+        agents.append(ppo.build(args, 5, box([-1] * 3, [1] * 3), "cpu"))
+    minibatches, alpha = ppo.critic_minibatches(400, 16, 5, "cpu")[:5], torch.tensor(0.3)
+    initial = agents[0].critics.net[0].weight.detach().clone()
+    torch.manual_seed(2)
+    plain_loss, _ = ppo.critic_pass(agents[0], buffer, minibatches, alpha, args)
+    torch.manual_seed(2)
+    device_loss = one_gather_per_pass(agents[1], buffer, minibatches, alpha, args)
+    torch.testing.assert_close(plain_loss, device_loss)
+    torch.testing.assert_close(list(agents[0].critics.parameters()), list(agents[1].critics.parameters()))
+    assert not torch.equal(agents[0].critics.net[0].weight, initial)  # the pass did train
 
 
 @needs_cpp
@@ -625,7 +679,7 @@ def test_same_seed_gives_identical_metrics(tmp_path, monkeypatch):
         (["--buffer-size", "0"], "--buffer-size 0 must hold at least one rollout"),
         (["--num-steps", "5001"], "not divisible into minibatches"),
         (["--min-target", "--num-critics", "1"], "--min-target needs"),
-        (["--num-steps", "0"], "--minibatch-size, --num-envs and --num-steps must be positive"),
+        (["--num-steps", "0"], "--num-envs and --num-steps must be positive"),
         (["--eval-checkpoint", "README.md"], "cannot load --eval-checkpoint 'README.md'"),
     ],
 )

@@ -82,7 +82,7 @@ def random_batch(n=64, obs_dim=5, act_dim=2, seed=1):
 def test_log_prob_is_finite_for_any_u_and_matches_float64():
     u = torch.linspace(-50, 50, 20001).unsqueeze(-1)
     mean, log_std = u + 1.2 * torch.sin(3 * u), torch.full_like(u, -0.2)
-    logp = sac.policy_log_prob(mean, log_std, u, torch.ones(1))
+    logp = sac.env_action_log_prob(mean, log_std, u, torch.ones(1))
     assert torch.isfinite(logp).all()
     # float64 reference through log(1 - tanh(u)^2) = -2 log cosh(u), accurate on all of [-50, 50]
     u64 = u.double()
@@ -99,7 +99,7 @@ def test_log_prob_equals_torch_tanh_transformed_normal_with_rescaling():
     scale, bias = (high - low) / 2, (high + low) / 2
     mean, log_std = torch.randn(500, 2), torch.rand(500, 2) - 1.0
     u = torch.rand(500, 2) * 4 - 2  # |u| < 2, where the reference's atanh is exact to float64
-    ours = sac.policy_log_prob(mean, log_std, u, scale)
+    ours = sac.env_action_log_prob(mean, log_std, u, scale)
     dist = TransformedDistribution(
         Normal(mean.double(), log_std.double().exp()), [TanhTransform(), AffineTransform(bias.double(), scale.double())]
     )
@@ -300,9 +300,9 @@ def test_evaluation_follows_the_ppo_plus_protocol(monkeypatch):
     monkeypatch.setattr(env, "reset", lambda seed=None, **kw: seeds.append(seed) or real_reset(seed=seed, **kw))
     torch.manual_seed(0)
     actor = sac.Actor(3, env.action_space, 16)
-    returns = sac.evaluate(actor, env, 3, seed=5, device="cpu")
+    returns = sac.evaluate(actor, env, 3, seed=5)
     assert seeds == [10_005, 10_006, 10_007] and sac.EVAL_SEED_OFFSET == 10_000
-    assert returns == sac.evaluate(actor, env, 3, seed=5, device="cpu")  # deterministic: tanh(mean)
+    assert returns == sac.evaluate(actor, env, 3, seed=5)  # deterministic: tanh(mean)
     assert len(set(returns)) == 3  # three different start states
 
 

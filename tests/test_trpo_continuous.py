@@ -204,12 +204,13 @@ def test_gae_matches_a_plain_loop_with_terminations_truncations_and_the_rollout_
         return torch.tensor(x, dtype=torch.float64)
 
     for lam in (0.0, 0.5, 0.95, 1.0):
-        ours = trpo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, lam)
+        ours, returns = trpo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, lam)
+        np.testing.assert_allclose(returns.numpy(), ours.numpy() + v, rtol=1e-12, atol=1e-12)  # the critic's target
         np.testing.assert_allclose(
             ours.numpy(), reference_gae(r, v, vn, term, trunc, gamma, lam), rtol=1e-12, atol=1e-12
         )
     # the truncation at t = 7 bootstraps from V(s'_7); at lam = 0 that is the whole advantage there
-    ours = trpo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, 0.0)
+    ours, _ = trpo.gae(as_t(r), as_t(v), as_t(vn), as_t(term), as_t(np.maximum(term, trunc)), gamma, 0.0)
     assert ours[7, 0].item() == pytest.approx(r[7, 0] + gamma * vn[7, 0] - v[7, 0])
     assert ours[3, 0].item() == pytest.approx(r[3, 0] - v[3, 0])  # termination: no bootstrap
 
@@ -397,7 +398,7 @@ class Spies:
             if event[0] == "rollout":
                 out.append(dict(rollout=event[1], steps=[]))
             elif event[0] == "gae":
-                out[-1]["advantages"] = event[1]
+                out[-1]["advantages"] = event[1][0]
             else:
                 out[-1]["steps"].append(event)
         return out
@@ -572,7 +573,7 @@ def test_saved_model_reproduces_the_deterministic_eval_return_with_frozen_normal
     # evaluation used the saved statistics and left them as they were
     assert all(np.array_equal(saved["normalizer"][k], v) for k, v in reloaded.agent.normalizer.state_dict().items())
     identity = trpo.Normalizer(11, 2, 0.99, norm_obs=False)
-    unnormalised = trpo.evaluate(out.agent.actor, identity, trpo.make_env("Hopper-v5"), 3, 7, "cpu")
+    unnormalised = trpo.evaluate(out.agent.actor, identity, trpo.make_env("Hopper-v5"), 3, 7)
     assert unnormalised != out.eval_returns  # so the statistics matter to the reproduced return
 
 
