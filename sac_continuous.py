@@ -235,31 +235,42 @@ class Actor(nn.Module):
         return self.env_action(self.squash(self(obs)[0]))
 
 
+class BatchedLinear(nn.Module):
+    """`n` independent linear layers applied as one batched matmul: [B, in] or [n, B, in] -> [n, B, out]. Weight k is
+    the k-th network's nn.Linear weight transposed, initialised as nn.Linear's (CleanRL's)."""
+
+    def __init__(self, n: int, fan_in: int, fan_out: int):
+        super().__init__()
+        weight, bias = torch.empty(n, fan_in, fan_out), torch.empty(n, 1, fan_out)
+        linear_init_(weight, bias, fan_in)
+        self.weight, self.bias = nn.Parameter(weight), nn.Parameter(bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x.expand(len(self.weight), *x.shape[-2:]), self.weight)
+
+
 class Critics(nn.Module):
-    """Both soft Q-networks Q_1, Q_2 (256x256 ReLU, CleanRL's SoftQNetwork) as one network whose layers are
-    batched matmuls over the critic index: (s, a) [B, obs], [B, act] -> [2, B]. Weight k of layer l is
-    critic k's nn.Linear weight transposed, so Q_k here is exactly the separate critic with those weights."""
+    """Both soft Q-networks Q_1, Q_2 (256x256 ReLU, CleanRL's SoftQNetwork) as one network of batched layers over
+    the critic index: (s, a) [B, obs], [B, act] -> [2, B]; Q_k is exactly the separate critic with weights k."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, num_critics: int = 2):
         super().__init__()
         sizes = [obs_dim + act_dim, hidden, hidden, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
+        layers = []
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-            weight, bias = torch.empty(num_critics, fan_in, fan_out), torch.empty(num_critics, 1, fan_out)
-            linear_init_(weight, bias, fan_in)
-            self.weights.append(nn.Parameter(weight))
-            self.biases.append(nn.Parameter(bias))
+            layers += [BatchedLinear(num_critics, fan_in, fan_out), nn.ReLU(inplace=True)]  # in place, as CleanRL's
+        self.net = nn.Sequential(*layers[:-1])
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([obs, action], dim=-1)
-        x = x.expand(len(self.weights[0]), *x.shape)
-        last = len(self.weights) - 1
-        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(bias, x, weight)
-            if i < last:
-                x = x.relu_()  # in place: baddbmm's backward does not need its output
-        return x.squeeze(-1)
+        return self.net(torch.cat([obs, action], dim=-1)).squeeze(-1)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # files written before issue 34 held the layers as weights.i and biases.i: the same tensors, renamed
+        for i in range(len(self.net) // 2 + 1):
+            for old, new in ((f"weights.{i}", f"net.{2 * i}.weight"), (f"biases.{i}", f"net.{2 * i}.bias")):
+                if prefix + old in state_dict:
+                    state_dict[prefix + new] = state_dict.pop(prefix + old)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
 # ---------------------------------------------------------------- the math of SAC
@@ -475,6 +486,9 @@ def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> Sim
     # the temperature: tuned from log alpha = 0 (alpha = 1) with the critics' learning rate, as CleanRL, or fixed
     # by --no-autotune --alpha A, which has no log alpha
     log_alpha = torch.zeros(1, device=device, requires_grad=True) if args.autotune else None
+    # the critics' weights, then their biases: the order of the layout before issue 34, so that an older checkpoint's
+    # Adam state lands on the same tensors
+    critic_params = [getattr(layer, kind) for kind in ("weight", "bias") for layer in critics.net[::2]]
     return SimpleNamespace(
         actor=actor,
         critics=critics,
@@ -483,7 +497,7 @@ def build(args: Args, obs_dim: int, action_space: gym.spaces.Box, device) -> Sim
         autotune=args.autotune,
         target_entropy=-args.target_entropy_scale * act_dim,
         alpha=log_alpha.detach().exp() if args.autotune else torch.tensor(args.alpha, device=device),
-        critic_optimizer=optim.Adam(critics.parameters(), lr=args.q_lr, **fused),
+        critic_optimizer=optim.Adam(critic_params, lr=args.q_lr, **fused),
         actor_optimizer=optim.Adam(actor.parameters(), lr=args.policy_lr, **fused),
         alpha_optimizer=optim.Adam([log_alpha], lr=args.q_lr, **fused) if args.autotune else None,
     )

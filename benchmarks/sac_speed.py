@@ -146,7 +146,7 @@ def copy_plain_into(P: SimpleNamespace, learner: SimpleNamespace) -> None:
         learner.alpha = learner.log_alpha.detach().exp()
         for twin, pair in ((learner.critics, (P.qf1, P.qf2)), (learner.target_critics, (P.qf1_target, P.qf2_target))):
             linears = [[m for m in net if isinstance(m, nn.Linear)] for net in pair]
-            for layer, (weight, bias) in enumerate(zip(twin.weights, twin.biases)):
+            for layer, (weight, bias) in enumerate((m.weight, m.bias) for m in twin.net[::2]):
                 for k in range(2):
                     weight[k].copy_(linears[k][layer].weight.T)
                     bias[k, 0].copy_(linears[k][layer].bias)

@@ -164,7 +164,7 @@ def test_replay_buffer_is_fifo_and_samples_only_filled_rows():
 def test_targets_take_the_min_of_the_target_critics_bootstrap_truncations_and_not_terminations():
     _, fast, _ = plain_and_fast()
     with torch.no_grad():
-        fast.target_critics.weights[-1][1].mul_(3.0)  # make the two target critics disagree
+        fast.target_critics.net[-1].weight[1].mul_(3.0)  # make the two target critics disagree
     final_obs, reset_obs = torch.randn(1, 5), torch.randn(1, 5)
     # rows: truncated (s' = the true final observation, terminated = 0), terminated, and the same
     # truncated step had s' wrongly been the reset observation
@@ -212,8 +212,25 @@ def test_twin_critic_computes_exactly_two_separate_critics_values_and_gradients(
     for k, net in enumerate((plain.qf1, plain.qf2)):
         linears = [m for m in net if isinstance(m, torch.nn.Linear)]
         for layer, lin in enumerate(linears):
-            torch.testing.assert_close(fast.critics.weights[layer].grad[k], lin.weight.grad.T, rtol=1e-5, atol=1e-6)
-            torch.testing.assert_close(fast.critics.biases[layer].grad[k, 0], lin.bias.grad, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(
+                fast.critics.net[2 * layer].weight.grad[k], lin.weight.grad.T, rtol=1e-5, atol=1e-6
+            )
+            torch.testing.assert_close(fast.critics.net[2 * layer].bias.grad[k, 0], lin.bias.grad, rtol=1e-5, atol=1e-6)
+
+
+def test_twin_critic_loads_the_layout_before_batched_layers():
+    """Checkpoints and saved models written before issue 34 name the twin critic's layers weights.i and biases.i:
+    they load into the BatchedLinear layers unchanged, and the critic computes what it computed."""
+    torch.manual_seed(0)
+    critics = sac.Critics(5, 2, 16)
+    old = {f"{kind}.{i}": getattr(critics.net[2 * i], field).detach().clone()
+           for i in range(3) for kind, field in (("weights", "weight"), ("biases", "bias"))}  # fmt: skip
+    torch.manual_seed(1)
+    loaded = sac.Critics(5, 2, 16)
+    loaded.load_state_dict(old)
+    obs, actions = torch.randn(8, 5), torch.randn(8, 2)
+    assert torch.equal(loaded(obs, actions), critics(obs, actions))
+    assert sorted(loaded.state_dict()) == sorted(f"net.{2 * i}.{f}" for i in range(3) for f in ("weight", "bias"))
 
 
 def test_fast_update_gives_the_same_weights_as_the_plain_cleanrl_update():
