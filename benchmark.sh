@@ -155,6 +155,13 @@ checkpoint_of() {  # config env seed -> the latest of its run folders that holds
 # SIGINT here (the local sweep's on_signal, Slurm's scancel, --signal-lead's USR1 in a task) is passed on to the
 # run as SIGTERM, and the run checkpoints at its next update and exits 143
 RUN_PID="" STOPPING=0 TRAPPED=0
+# the commit of the checkout the scripts run from, for each log's header line (plot_results.py's runs table reads
+# it): 7 hex digits, +changes where tracked files differ from it, unknown outside a git checkout
+code_of() {
+  local sha
+  sha="$(git -C "$ROOT" rev-parse --short=7 HEAD 2>/dev/null)" || { echo unknown; return; }
+  git -C "$ROOT" diff --quiet HEAD -- 2>/dev/null && echo "$sha" || echo "$sha+changes"
+}
 stop_run() { STOPPING=1 TRAPPED=1; [[ -z "$RUN_PID" ]] || kill -TERM "$RUN_PID" 2>/dev/null; }
 # pid -> the run's own exit status. A trapped signal ends `wait` early with 128 + its number, and the run may end
 # while the trap runs (a Ctrl-C reaches it too): so wait again until a wait ends untrapped; bash keeps the status
@@ -167,7 +174,7 @@ wait_run() {
 run_one() {  # label threads where name env seed cmd -> the run's exit status
   trap stop_run TERM INT  # (Ctrl-C signals the run itself as well; a run keeps the first signal it gets)
   local label="$1" threads="$2" where="$3" name="$4" env="$5" seed="$6" cmd="$7" base rc start=$SECONDS d lock
-  local resume run
+  local resume run code
   base="$(base_of "$name" "$env" "$seed")"
   mkdir -p "$(dirname "$base")"
   # the log, locked while the run lives: a second copy of the run (the same array submitted twice, a local
@@ -180,15 +187,15 @@ run_one() {  # label threads where name env seed cmd -> the run's exit status
   rm -f "$base.failed" "$base.stopped" "$base.done"
   # one folder per run: the latest one with a checkpoint goes on where it stopped (the scripts run inside $OUT,
   # so it is runs/<folder>); the others (attempts that stopped before their first checkpoint) are removed
-  resume="$(checkpoint_of "$name" "$env" "$seed")" run="$cmd"
+  resume="$(checkpoint_of "$name" "$env" "$seed")" run="$cmd" code="$(code_of)"
   while IFS= read -r d; do [[ "$d" == "$resume" ]] || rm -rf "$d"; done < <(run_dirs_of "$name" "$env" "$seed")
   if [[ -n "$resume" ]]; then
     resume="runs/${resume##*/}" run+=" --resume $(printf '%q' "runs/${resume##*/}")"
     echo "[$label] resume $name $env seed $seed from $resume/checkpoint.pt"
-    echo "# resuming $resume in $OUT$where with OMP_NUM_THREADS=$threads: $run" >>"$base.log"
+    echo "# resuming $resume in $OUT$where with OMP_NUM_THREADS=$threads, code $code: $run" >>"$base.log"
   else
     echo "[$label] start $name $env seed $seed"
-    echo "# in $OUT$where with OMP_NUM_THREADS=$threads: $run" >"$base.log"
+    echo "# in $OUT$where with OMP_NUM_THREADS=$threads, code $code: $run" >"$base.log"
   fi
   if ((STOPPING)); then
     rc=143

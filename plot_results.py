@@ -5,9 +5,11 @@
 #         directory of benchmark.sh (`results/benchmark/<name>`, whose `runs/` is read and `logs/` ignored) or a
 #         directory of run folders itself; the scalar `--key` (default `eval/episodic_return`).
 # Writes: per DIR, `<name>.png` (one panel per env, one line per exp: mean ± standard error over seeds of the
-#         binned, rolling-mean-smoothed curves) and `<name>.md` (final returns per exp and env, and an aggregate
-#         over envs: IQM of min-max-normalised final returns with a stratified-bootstrap 95% CI, as rliable does),
-#         into `--out-dir` (default: DIR itself). <name> is DIR's name, or the sweep's for a sweep's `runs/`.
+#         binned, rolling-mean-smoothed curves) and `<name>.md` (final returns and means of the last --last
+#         values per exp and env; an aggregate over envs: IQM of min-max-normalised final returns with a
+#         stratified-bootstrap 95% CI, as rliable does; one row per run: final, last, best, training return, wall
+#         time, and, from a sweep's logs, --compile or eager and the commit), into `--out-dir` (default: DIR
+#         itself). <name> is DIR's name, or the sweep's for a sweep's `runs/`.
 #         With LABEL=DIR arguments (and --name NAME) instead: ONE `NAME.png` and `NAME.md` (default: into the current
 #         directory) comparing the sweeps, each sweep's exp shown as LABEL, or as LABEL/exp where it has several (after
 #         the `.done` filter, which reads each sweep's own `logs/`). An argument is split at its first `=` unless it is
@@ -67,7 +69,11 @@ class Args:
     compare: Annotated[Optional[Tuple[str, str]], tyro.conf.arg(metavar="A B")] = None
     """print config A minus config B per env (Welch 95% CI, bootstrap CI) instead of writing the figure and table"""
     last: int = 5
-    """with --compare: each seed's score is the mean of its last this many logged values of --key"""
+    """each seed's score in --compare and in the table's last-values columns: the mean of its last this many values"""
+    note: str = ""
+    """a last line for the figure's title: what its reader must know that the runs do not say (a cut budget, say)"""
+    code: List[str] = field(default_factory=list)
+    """CHECKOUT=COMMIT ...: the commit of a sweep's runs whose log names none, by the folder their script ran from"""
 
 
 class RunName(NamedTuple):
@@ -83,6 +89,7 @@ class Run(NamedTuple):
     steps: np.ndarray  # the raw logged steps of --key, in step order
     values: np.ndarray  # the raw logged values of --key
     budget: Optional[int] = None  # --total-timesteps of its benchmark.sh `.done` marker, where it has one
+    base: Optional[Path] = None  # its benchmark.sh logs/<exp>/<env>__<seed> (.log, .done), in a sweep
 
 
 def warn(message: str) -> None:
@@ -186,8 +193,13 @@ def marker_budget(marker: Path) -> Optional[int]:
 
 
 def with_budgets(runs: Dict[Tuple[str, str, int], Run], logs: Path) -> Dict[Tuple[str, str, int], Run]:
-    """The runs of a benchmark.sh sweep, each with the budget its `logs/<exp>/<env>__<seed>.done` marker records."""
-    return {k: r._replace(budget=marker_budget(logs / k[1] / f"{k[0]}__{k[2]}.done")) for k, r in runs.items()}
+    """The runs of a benchmark.sh sweep, each with its `logs/<exp>/<env>__<seed>` and the budget its `.done` marker
+    records."""
+    out = {}
+    for (env, exp, seed), r in runs.items():
+        base = logs / exp / f"{env}__{seed}"
+        out[(env, exp, seed)] = r._replace(budget=marker_budget(base.with_name(base.name + ".done")), base=base)
+    return out
 
 
 def relabel(runs: Dict[Tuple[str, str, int], Run], label: str) -> Dict[Tuple[str, str, int], Run]:
@@ -199,6 +211,52 @@ def relabel(runs: Dict[Tuple[str, str, int], Run], label: str) -> Dict[Tuple[str
         (env, shown[exp], seed): run._replace(name=run.name._replace(exp=shown[exp]))
         for (env, exp, seed), run in runs.items()
     }
+
+
+# ---------------------------------------------------------------- what a run's folder and log say about it
+EAGER_FALLBACK = "warning: --compile runs eager"  # ppo_plus_continuous.py's line where inductor cannot compile
+CODE_IN_HEADER = re.compile(r"^# (?:in|resuming) .*?, code (\S+): ", re.M)  # benchmark.sh's log header lines
+
+
+def wall_time(run_dir: Path) -> Tuple[float, int]:
+    """(seconds, segments): the sum over the run folder's event files (one per start or resume) of the time from
+    each file's first event to its last, so the time a stopped run spent stopped is left out."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    total, files = 0.0, sorted(run_dir.glob("events.out.tfevents.*"))
+    for f in files:
+        times = [e.wall_time for e in EventFileLoader(str(f)).Load()]
+        total += max(times) - min(times) if times else 0.0
+    return total, len(files)
+
+
+def training_return(run: Run, span: int = 100_000) -> Tuple[float, int]:
+    """(mean, episodes) of `charts/episodic_return` over the episodes that ended in the run's last `span` env steps:
+    after its budget (else its last logged step) minus span. (nan, 0) where none did."""
+    steps, values = read_scalar(run.path, "charts/episodic_return")
+    end = run.budget if run.budget is not None else int(run.steps[-1])
+    kept = values[steps > end - span]
+    return (float(kept.mean()) if len(kept) else math.nan), len(kept)
+
+
+def log_facts(run: Run, checkouts: Dict[str, str]) -> Tuple[str, str]:
+    """(mode, code) of a sweep's run, from its `.done` marker (an unfinished run's: its log's header) and log.
+    mode: `--compile` where its command has the flag and its log no EAGER_FALLBACK line, `eager (--compile fell
+    back)` where it has one, else `eager`. code: the commit(s) its log's header lines name (benchmark.sh writes
+    them), else checkouts[the folder its script ran from], else `?`. ("-", "-") for a run outside a sweep."""
+    if run.base is None:
+        return "-", "-"
+    marker, log_path = (run.base.with_name(run.base.name + suffix) for suffix in (".done", ".log"))
+    log = log_path.read_text(errors="replace") if log_path.is_file() else ""
+    header = re.search(r"^# (?:in|resuming) .*?: (.*)$", log, re.M)  # an unfinished run's command (no marker)
+    command = marker.read_text() if marker.is_file() else header.group(1) if header else ""
+    compiled = "--compile" in command.split()
+    mode = ("eager (--compile fell back)" if EAGER_FALLBACK in log else "--compile") if compiled else "eager"
+    codes = list(dict.fromkeys(CODE_IN_HEADER.findall(log)))
+    if not codes:
+        script = next((Path(t) for t in command.split() if t.endswith(".py")), None)
+        codes = [checkouts.get(str(script.parent), "?") if script else "?"]
+    return mode, " + ".join(codes)
 
 
 # ---------------------------------------------------------------- maths
@@ -402,9 +460,12 @@ def md_table(header: List[str], rows: List[List[str]]) -> List[str]:
     return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
 
 
-def write_table(path: Path, name: str, runs, key: str, resamples: int = 10000, seed: int = 0) -> dict:
-    """Writes the markdown tables of final returns and of the aggregate over envs; returns the aggregate as
-    {exp: {"iqm", "low", "high", "mean", "envs", "runs"}}."""
+def write_table(
+    path: Path, name: str, runs, key: str, resamples: int = 10000, seed: int = 0, last: int = 5, checkouts=None
+) -> dict:
+    """Writes the markdown tables of final returns, of the means of the last `last` values, of the aggregate over
+    envs and of the runs (runs_table); returns the aggregate as {exp: {"iqm", "low", "high", "mean", "envs",
+    "runs"}}."""
     finals = final_returns(runs)
     envs = env_order(env for env, _ in finals)
     exps = sorted({exp for _, exp in finals})
@@ -431,6 +492,16 @@ def write_table(path: Path, name: str, runs, key: str, resamples: int = 10000, s
     lines += md_table(["exp"] + envs, cells)
     lines += ["", "Env step of that final value, mean over seeds:", ""]
     lines += md_table(["exp"] + envs, steps)
+    lasts = [
+        [exp]
+        + [
+            "-" if (env, exp) not in finals else "{:.1f} ± {:.1f}".format(*mean_se(last_means(runs, env, exp, last)))
+            for env in envs
+        ]
+        for exp in exps
+    ]
+    lines += ["", f"Each seed's mean of its last {last} logged values, `mean ± standard error` over seeds:", ""]
+    lines += md_table(["exp"] + envs, lasts)
 
     scores, degenerate = normalise(finals)
     aggregate, rows = {}, []
@@ -455,8 +526,38 @@ def write_table(path: Path, name: str, runs, key: str, resamples: int = 10000, s
         caption += f" All final returns are equal in {', '.join(degenerate)}: every run there scores 0.0."
     lines += ["", "## Aggregate over envs", "", caption, ""]
     lines += md_table(["exp", "IQM", "95% CI", "mean", "envs", "runs"], rows)
+    lines += ["", "## Runs", ""] + runs_table(runs, key, last, checkouts or {})
     path.write_text("\n".join(lines) + "\n")
     return aggregate
+
+
+def runs_table(runs, key: str, last: int, checkouts: Dict[str, str]) -> List[str]:
+    """The markdown lines of one row per run (exp, env in Figure 4's order, seed): its final value and step, the
+    mean of its last `last` values, its training return over the last 100k steps (training_return), its wall time
+    (wall_time), and its mode and code (log_facts); values and steps raw (unbinned, unsmoothed)."""
+    rank = {env: k for k, env in enumerate(env_order(env for env, _, _ in runs))}
+    rows = []
+    for (env, exp, seed), run in sorted(runs.items(), key=lambda kv: (kv[0][1], rank[kv[0][0]], kv[0][2])):
+        train, episodes = training_return(run)
+        seconds, segments = wall_time(run.path)
+        rows.append(
+            [exp, env, str(seed), f"{run.values[-1]:.1f} ({run.steps[-1]})", f"{run.values[-last:].mean():.1f}"]
+            + [f"{run.values.max():.1f} ({run.steps[np.argmax(run.values)]})"]
+            + [f"{train:.1f} ({episodes})" if episodes else "-", f"{seconds:,.0f} s ({segments})"]
+            + list(log_facts(run, checkouts))
+        )
+    caption = (
+        f"Final `{key}` (its env step); the mean of the run's last {last} values; the best (its first env step); "
+        f"training return: "
+        f"`charts/episodic_return` averaged over the episodes that ended in the last 100k env steps (their number); "
+        f"wall time: the sum over the run's event files (one per start or resume: segments) of the time from "
+        f"each file's first event to its last, stops left out; mode: `--compile` unless the run ran eager (its "
+        f"command had no `--compile`, or its log says `{EAGER_FALLBACK}`); code: the commit the log names, or the "
+        f"one --code gives the script's folder (`?`: neither; `-`: not a benchmark.sh sweep)."
+    )
+    header = ["exp", "env", "seed", "final (step)", f"last {last}", "best (step)", "training return, last 100k"]
+    header.append("wall time")
+    return [caption, ""] + md_table(header + ["mode", "code"], rows)
 
 
 def compare_table(name: str, runs, a: str, b: str, key: str, last: int = 5, resamples: int = 10000, seed: int = 0):
@@ -550,11 +651,13 @@ def wrap_parts(parts: List[str], width: int) -> List[str]:
     return lines
 
 
-def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_return", band: str = "se"):
+def plot(
+    name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_return", band: str = "se", note: str = ""
+):
     """One panel per env (env_order; grid), titled with its budget (env_budgets), one line per exp (same colour in
     every panel) with a ± SE (or ± std) band of the binned, smoothed curves over seeds; markers on a line of
-    ≤ MARKER_MAX_POINTS points; the legend in a spare grid cell where there is one, else below. Returns the
-    figure."""
+    ≤ MARKER_MAX_POINTS points; the legend in a spare grid cell where there is one, else below; `note`, where
+    given, as the title's last line(s). Returns the figure."""
     envs = env_order(env for env, _, _ in runs)
     exps = sorted({exp for _, exp, _ in runs})
     budgets = env_budgets(runs)
@@ -563,10 +666,14 @@ def plot(name: str, runs, bin_size: int, window: int, key: str = "eval/episodic_
     nrows, ncols = grid(len(envs))
     spare = nrows * ncols - len(envs)
     width = max(6.0, 5.0 * ncols)
-    title = wrap_parts(
-        [f"{name}: mean ± {'SE' if band == 'se' else 'std'} over seeds", smoothing_text(runs, bin_size, window)],
-        int(9 * width),
-    ) + textwrap.wrap(seed_text(runs), int(9 * width))
+    title = (
+        wrap_parts(
+            [f"{name}: mean ± {'SE' if band == 'se' else 'std'} over seeds", smoothing_text(runs, bin_size, window)],
+            int(9 * width),
+        )
+        + textwrap.wrap(seed_text(runs), int(9 * width))
+        + textwrap.wrap(note, int(9 * width))
+    )
     legend_cols = min(len(exps), 2 * ncols)
     legend_inches = 0.0 if spare else 0.3 * math.ceil(len(exps) / legend_cols) + 0.15
     height = 3.6 * nrows + 0.25 * len(title) + 0.3 + legend_inches
@@ -617,10 +724,16 @@ def check_args(args: Args) -> None:
         (not args.dirs, "give at least one DIR"),
         (args.last < 1, "--last must be at least 1"),
         (args.compare is not None and len(set(args.compare or ())) < 2, "--compare needs two different configs"),
+        (any(not re.fullmatch(r"[^=]+=\w+", c) for c in args.code), "--code takes CHECKOUT=COMMIT pairs"),
     ]
     for failed, message in problems:
         if failed:
             raise SystemExit(f"error: {message}")
+
+
+def checkouts(args: Args) -> Dict[str, str]:
+    """--code's CHECKOUT=COMMIT pairs as {CHECKOUT: COMMIT}, the checkout's trailing `/` dropped."""
+    return {folder.rstrip("/"): commit for folder, _, commit in (given.partition("=") for given in args.code)}
 
 
 def check_name(what: str, name: str) -> None:
@@ -681,9 +794,9 @@ def read_sweep(run_root: Path, args: Args) -> Dict[Tuple[str, str, int], Run]:
 def write_outputs(runs, name: str, out: Path, args: Args) -> List[Path]:
     out.mkdir(parents=True, exist_ok=True)
     table = out / f"{name}.md"
-    write_table(table, name, runs, args.key, args.resamples, args.seed)
+    write_table(table, name, runs, args.key, args.resamples, args.seed, args.last, checkouts(args))
     bin_size = eval_spacing(runs) if args.bin_size is None else args.bin_size  # per figure, from its own runs
-    fig = plot(name, runs, bin_size, args.window, args.key, args.band)
+    fig = plot(name, runs, bin_size, args.window, args.key, args.band, args.note)
     figure = out / f"{name}.png"
     fig.savefig(figure, dpi=120)
     plt.close(fig)

@@ -25,6 +25,17 @@ import torch  # noqa: E402
 torch.set_num_threads(1)
 
 
+def checkout_code() -> str:
+    """What benchmark.sh writes as `code` in its logs' header lines: this checkout's 7-digit commit, `+changes`
+    where tracked files differ from it, `unknown` outside a git checkout."""
+    git = ["git", "-C", str(ROOT)]
+    sha = subprocess.run(git + ["rev-parse", "--short=7", "HEAD"], capture_output=True, text=True)
+    if sha.returncode:
+        return "unknown"
+    same = subprocess.run(git + ["diff", "--quiet", "HEAD", "--"], capture_output=True).returncode == 0
+    return sha.stdout.strip() + ("" if same else "+changes")
+
+
 def read_scalars(run_dir) -> dict:
     """{tag: [(step, value), ...]} of every scalar in a tensorboard run folder."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator

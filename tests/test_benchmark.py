@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import BENCH, PY, ROOT, bench, commands, fake_env, read_records, read_scalars
+from conftest import BENCH, PY, ROOT, bench, checkout_code, commands, fake_env, read_records, read_scalars
 
 import ppo_continuous
 import trpo_continuous
@@ -230,7 +230,7 @@ def test_tiny_sweep_writes_one_run_folder_and_log_per_run(tiny_sweep):
         assert "Traceback" not in log
         done = (out / "logs" / algo / f"InvertedPendulum-v5__{seed}.done").read_text().strip()
         assert done == line(f"{algo}_continuous.py", algo, "InvertedPendulum-v5", seed, 256, *TINY_FLAGS)
-        assert log.splitlines()[0] == f"# in {out} with OMP_NUM_THREADS=1: {done}"
+        assert log.splitlines()[0] == f"# in {out} with OMP_NUM_THREADS=1, code {checkout_code()}: {done}"
         # with no progress bar the script prints one line per evaluation
         assert eval_steps_in_log(log) == ["global_step=128", "global_step=256"]
 
@@ -415,7 +415,8 @@ def assert_resumed_in_their_folders(out, records, before, stopped):
         log = base.with_suffix(".log").read_text().splitlines()
         first, cmd = log[0], base.with_suffix(".done").read_text().strip()
         assert first.endswith(f": {cmd}") and "--resume" not in cmd  # .done holds the sweep's own command
-        assert f"# resuming runs/{d.name} in {out} with OMP_NUM_THREADS=1: {cmd} --resume runs/{d.name}" in log
+        header = f"# resuming runs/{d.name} in {out} with OMP_NUM_THREADS=1, code {checkout_code()}: {cmd}"
+        assert f"{header} --resume runs/{d.name}" in log
         assert any(ln.startswith(f"resuming runs/{d.name} at step ") for ln in log)
         assert not base.with_suffix(".stopped").exists()
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import BENCH, PY, ROOT, bench, commands, fake_env, read_records, read_scalars
+from conftest import BENCH, PY, ROOT, bench, checkout_code, commands, fake_env, read_records, read_scalars
 
 ENV = "InvertedPendulum-v5"
 
@@ -221,7 +221,7 @@ def test_an_array_task_runs_its_manifest_line_as_a_local_sweep_runs_it(tmp_path,
     assert (logs / f"{ENV}__1.done").read_text() == cmd + "\n"
     assert (logs / f"{ENV}__1.log").read_text().splitlines()[
         0
-    ] == f"# in {out} on node7, Slurm job 77_3 with OMP_NUM_THREADS=3: {cmd}"
+    ] == f"# in {out} on node7, Slurm job 77_3 with OMP_NUM_THREADS=3, code {checkout_code()}: {cmd}"
     [run] = (out / "runs").iterdir()
     assert run.name.startswith(f"{ENV}__sac__1__")
     # the same task again (requeued, or the script submitted again by hand) leaves the finished run alone
@@ -763,7 +763,8 @@ def test_a_sweep_runs_as_a_job_array_on_a_real_slurm(slurm, tmp_path):
         assert base.with_suffix(".done").read_text() == cmd + "\n"
         log = base.with_suffix(".log").read_text().splitlines()
         # the node as Slurm names it (slurm.conf's NodeName), which is not this machine's hostname
-        assert log[0] == f"# in {out} on localhost, Slurm job {job}_{task} with OMP_NUM_THREADS=1: {cmd}"
+        code = checkout_code()
+        assert log[0] == f"# in {out} on localhost, Slurm job {job}_{task} with OMP_NUM_THREADS=1, code {code}: {cmd}"
         assert [ln.split()[0] for ln in log if "eval/episodic_return=" in ln] == ["global_step=200", "global_step=400"]
         assert (
             (folder / f"task-{job}_{task}.out")

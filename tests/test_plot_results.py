@@ -7,6 +7,7 @@ import math
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -503,6 +504,7 @@ def test_a_dir_with_an_equals_sign(tmp_path, monkeypatch, capsys):
         (["{tmp}", "--compare", "ppo", "ppo"], "--compare needs two different configs"),
         (["{tmp}", "--compare", "ppo", "sac", "--key", "charts/episodic_return"], "--compare: no runs of sac in"),
         (["{tmp}", "--last", "0"], "--last must be at least 1"),
+        (["{tmp}", "--code", "/co/de5"], "--code takes CHECKOUT=COMMIT pairs"),
     ],
 )
 def test_one_line_errors(tmp_path, flags, message):
@@ -695,7 +697,8 @@ def test_five_mujoco_envs_go_in_3_rows_of_2_in_the_papers_order_with_the_legend_
         for env in envs
         for exp in EXPS
     }
-    fig = pr.plot("five", runs, 20000, 5, KEY)
+    fig = pr.plot("five", runs, 20000, 5, KEY, note="Humanoid-v5 ran 1M steps, a fifth of the authors' 5M")
+    assert fig._suptitle.get_text().splitlines()[-1] == "Humanoid-v5 ran 1M steps, a fifth of the authors' 5M"
     titles = [ax.get_title().split(",")[0] for ax in fig.axes]
     assert titles == ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Ant-v5", "Humanoid-v5"]
     assert fig.axes[0].get_gridspec().get_geometry() == (3, 2)
@@ -805,3 +808,81 @@ def test_compare_prints_welch_and_bootstrap_per_env_and_writes_nothing(sweep, tm
         cells[("Hopper-v5", "ppo − ppo_plus")] == "-50.0" and cells[("Hopper-v5", "CI excludes 0")] == "yes, ppo below"
     )
     assert cells[("Hopper-v5", "ppo: mean ± SE (seeds)")] == "220.0 ± 5.8 (3)"  # the final values 210, 220, 230
+
+
+def write_segments(run_dir, segments):
+    """One event file per segment, [(seconds it ran, [(key, value, step), ...])]: its scalars spread over its seconds,
+    the last one at its end; each file's first event (the writer's own) is written at the segment's start."""
+    for k, (seconds, scalars) in enumerate(segments):
+        w = SummaryWriter(str(run_dir), filename_suffix=f".{k}")
+        start = time.time()
+        for j, (key, v, step) in enumerate(scalars):
+            w.add_scalar(key, v, step, walltime=start + seconds * (j + 1) / len(scalars))
+        w.close()
+
+
+def test_runs_table_reads_each_runs_event_files_marker_and_log(tmp_path):
+    """One row per run: final value (step), last-5 mean, training return over the last 100k steps of the marker's
+    budget, wall time summed over the event files (one per start or resume, stops left out), and the mode and code
+    from the marker and log: the code a log header names, else --code's for the script's folder, else `?`."""
+    d, flags = tmp_path / "fig", "--total-timesteps 1000000 --no-progress-bar"
+    evals = lambda values, first: [(KEY, v, first + 200_000 * k) for k, v in enumerate(values)]  # noqa: E731
+    ep = "charts/episodic_return"
+    runs = {  # (env, exp, seed): (segments, command, log)
+        ("Humanoid-v5", "ppo_plus", 1): (
+            [(900.2, evals([1, 2, 3], 200_000)), (300.1, [(ep, 100, 850_000), (ep, 10, 920_000), (ep, 30, 990_000)])],
+            f"python /co/de5/ppo_plus_continuous.py {flags} --compile",
+            "# in /x with OMP_NUM_THREADS=1, code abc1234: python ...\nresumed\n"
+            "# resuming runs/r in /x with OMP_NUM_THREADS=1, code abc1234: python ... --resume runs/r\n",
+        ),
+        ("Humanoid-v5", "ppo_plus", 2): (
+            [(60.2, evals([2, 2, 2, 2, 8], 200_000) + [(ep, 40, 990_000)])],
+            f"python /co/de5/ppo_plus_continuous.py {flags} --compile",
+            "# in /x with OMP_NUM_THREADS=1: python ...\nwarning: --compile runs eager: no C++ compiler\n",
+        ),
+        ("Hopper-v5", "ppo", 1): (
+            [(10.1, [(KEY, v, 100_000 * k) for k, v in zip(range(4, 11), [1, 1, 9, 1, 1, 1, 7])])],
+            f"python /elsewhere/ppo_continuous.py {flags}",
+            "# in /x with OMP_NUM_THREADS=1: python ...\n",
+        ),
+    }
+    for (env, exp, seed), (segments, command, log) in runs.items():
+        write_segments(d / "runs" / f"{env}__{exp}__{seed}__1", segments)
+        (d / "logs" / exp).mkdir(parents=True, exist_ok=True)
+        (d / "logs" / exp / f"{env}__{seed}.done").write_text(command + "\n")
+        (d / "logs" / exp / f"{env}__{seed}.log").write_text(log)
+    pr.main([str(d), "--out-dir", str(tmp_path), "--resamples", "100", "--code", "/co/de5/=84a76ee", "/co/x=1"])
+    text = (tmp_path / "fig.md").read_text()
+    runs_part = text[text.index("## Runs") :].splitlines()
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in runs_part if ln.startswith("| ")][1:]
+    assert rows == [
+        ["ppo", "Hopper-v5", "1", "7.0 (1000000)", "3.8", "9.0 (600000)", "-", "10 s (1)", "eager", "?"],
+        [
+            "ppo_plus",
+            "Humanoid-v5",
+            "1",
+            "3.0 (600000)",
+            "2.0",
+            "3.0 (600000)",
+            "20.0 (2)",
+            "1,200 s (2)",
+            "--compile",
+            "abc1234",
+        ],
+        [
+            "ppo_plus",
+            "Humanoid-v5",
+            "2",
+            "8.0 (1000000)",
+            "3.2",
+            "8.0 (1000000)",
+            "40.0 (1)",
+            "60 s (1)",
+            "eager (--compile fell back)",
+            "84a76ee",
+        ],
+    ]
+    lasts = table_cells(text[text.index("Each seed's mean of its last 5") :], "| exp |")
+    # by hand: Humanoid ppo_plus last-5 means 2.0 and 3.2 -> 2.6 ± 0.6; Hopper ppo 3.8 (one seed: SE 0)
+    assert lasts[("ppo_plus", "Humanoid-v5")] == "2.6 ± 0.6" and lasts[("ppo", "Hopper-v5")] == "3.8 ± 0.0"
+    assert lasts[("ppo", "Humanoid-v5")] == "-" and lasts[("ppo_plus", "Hopper-v5")] == "-"
