@@ -313,6 +313,9 @@ def test_plot_results_reads_the_sweep(tiny_sweep, tmp_path):
         finals = [read_scalars(d)["eval/episodic_return"][-1][1] for d in sorted((out / "runs").glob(f"*__{algo}__*"))]
         se = np.std(finals, ddof=1) / np.sqrt(2)
         assert f"| {algo} | {np.mean(finals):.1f} ± {se:.1f} (2) |" in table
+    # the runs table names each run's commit, read from the first line benchmark.sh wrote in its log
+    rows = [ln for ln in table[table.index("## Runs") :].splitlines() if ln.startswith(("| ppo |", "| trpo |"))]
+    assert len(rows) == 4 and all(ln.endswith(f"| eager | {checkout_code()} |") for ln in rows), rows
 
 
 def test_a_failed_run_is_reported_and_the_others_finish(tmp_path):
