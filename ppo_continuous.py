@@ -407,18 +407,20 @@ def bootstrap_values(value_fn, obs, next_obs, terminations, dones):
 def gae(rewards, values, next_values, terminations, dones, gamma: float, lam: float):
     """GAE-lambda (Schulman et al. 2015b) over a rollout of [T, N] tensors; returns (advantages, returns).
 
-    next_values = V(s'_t): V(s_{t+1}) inside an episode, V(true final observation) where the episode was
-    truncated, V(next observation) at the rollout's last step. delta_t = r_t + gamma (1 - term_t) V(s'_t) - V(s_t),
-    A_t = delta_t + gamma lam (1 - done_t) A_{t+1}: a termination does not bootstrap, a truncation does, and no
-    advantage flows across an episode end or past the rollout's cut. returns = A + V, the critic's target."""
+    values = V(s_t), the critic's values,
+    next_values = V(s'_t) where s'_t is the true next observation (the final one on truncation, next_obs after the
+    last step); inside an episode s'_t is s_{t+1}, so next_values[t] must equal values[t + 1] there.
+        delta_t = r_t + gamma (1 - term_t) V(s'_t) - V(s_t): a termination does not bootstrap, a truncation does,
+        A_t = delta_t + gamma lam (1 - done_t) A_{t+1},
+        and no advantage flows across an episode end or past the rollout's last step; returns = A + V."""
     deltas = rewards + gamma * (1.0 - terminations) * next_values - values
-    # the backward recursion runs in NumPy: thousands of tiny torch ops would cost more than the update
-    deltas_np = deltas.cpu().numpy()
+    # the backward recursion runs in NumPy: thousands of tiny torch ops would be slower
+    deltas = deltas.cpu().numpy()
     decay = (gamma * lam * (1.0 - dones)).cpu().numpy()
-    advantages = np.zeros_like(deltas_np)
-    running = np.zeros_like(deltas_np[0])
-    for t in reversed(range(len(deltas_np))):
-        running = deltas_np[t] + decay[t] * running
+    advantages = np.zeros_like(deltas)
+    running = np.zeros_like(deltas[0])  # the rollout's cut: nothing continues past its last step
+    for t in reversed(range(len(deltas))):
+        running = deltas[t] + decay[t] * running
         advantages[t] = running
     advantages = torch.as_tensor(advantages, device=rewards.device)
     return advantages, advantages + values
@@ -468,9 +470,10 @@ def out_of_bounds(x: torch.Tensor) -> tuple:
 # ---------------------------------------------------------------- acting, collecting, evaluating
 def collect_rollout(envs, actor, normalizer: Normalizer, next_obs: np.ndarray, steps_per_env: int, device):
     """Returns the on-policy batch D as [T, N, ...] tensors, the observation to continue from, and (return,
-    length, env steps into the rollout) of every episode that ended, in raw rewards. With SAME_STEP autoreset each
-    stored transition is a real env step, and s' is the true final observation where an episode ended. obs,
-    next_obs and rewards are normalised (a final observation with the statistics of the one it replaces)."""
+    length, env steps into the rollout) of every episode that ended. With SAME_STEP autoreset each
+    stored transition is a real env step, and s' is the true final observation where an episode ended.
+    D's obs, next_obs and rewards are normalised (a final observation with the statistics of the one it
+    replaces); the episodes' returns are in raw rewards."""
     n = envs.num_envs
     obs_dim, act_dim = next_obs.shape[1], envs.single_action_space.shape[0]
     D = {
@@ -497,7 +500,8 @@ def collect_rollout(envs, actor, normalizer: Normalizer, next_obs: np.ndarray, s
                 D["next_obs"][t, i] = normalizer.observation(infos["final_obs"][i], update=False)
                 episode = infos["final_info"]["episode"]
                 episodes.append((float(episode["r"][i]), int(episode["l"][i]), (t + 1) * n))
-    return {k: torch.as_tensor(v, device=device) for k, v in D.items()}, next_obs, episodes
+    batch = {k: torch.as_tensor(v, device=device) for k, v in D.items()}
+    return batch, next_obs, episodes
 
 
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with training
@@ -559,8 +563,8 @@ def load_checkpoint(path: str, device):
 
 # ---------------------------------------------------------------- training
 def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
-    """CleanRL's PPO for --total-timesteps env steps, from scratch or from resume = (checkpoint, its path) on; a
-    signal in stop (stop_signals()) ends the run after its current update, with a checkpoint."""
+    """CleanRL's PPO for --total-timesteps env steps, from scratch or from resume = (checkpoint, its path) on.
+    A signal in stop (stop_signals()) ends the run after its current update, with a checkpoint."""
     run = Run(args, resume, stop)  # the run's name and folder, its counters, writer and checkpoints; seeds every RNG
     envs, eval_env = make_vector_env(args.env_id, args.num_envs), make_eval_env(args, run.name)
     agent = build(args, envs.single_observation_space.shape[0], envs.single_action_space, device)

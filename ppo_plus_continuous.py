@@ -44,7 +44,7 @@ class Args:
     threads: Optional[int] = None
     """the number of torch CPU threads; by default torch's own choice (one per core)"""
     compile: bool = False
-    """torch.compile the critic loss and the soft values: faster updates after ~20 s of compiling at each start"""
+    """torch.compile the critic loss and soft values: 1.2-1.5x cheaper updates after ~23 s of compiling at each start"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases"""
     wandb_project_name: str = "ppo-plus"
@@ -230,8 +230,7 @@ class BatchedLayerNorm(nn.Module):
 
 
 class Tanh(nn.Module):
-    """tanh(x) = 2 sigmoid(2x) - 1, within 2e-7 of float64's tanh in float32.
-    Speed: 12-14% of an update (docs/results.md#ppo-speed-devices)."""
+    """tanh(x) = 2 sigmoid(2x) - 1, within 2e-7 of float64's tanh (speed: 12-14%, docs/results.md#ppo-speed-devices)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.compiler.is_compiling():  # inductor writes torch.tanh as the same form, with tanh's backward
@@ -345,9 +344,6 @@ class Critics(nn.Module):
 
 
 # ---------------------------------------------------------------- the math of PPO+
-LOG2 = math.log(2.0)
-
-
 def policy_log_prob(mean, log_std, u, bounded: bool) -> torch.Tensor:
     """log pi(x|s) of the policy's own action x = tanh(u) in [-1, 1]^d, from the stored pre-tanh sample u (§4.1):
     log N(u; mean, std) - sum log(1 - tanh(u)^2), with the stable identity log(1 - tanh(u)^2) = 2 (log 2 - u -
@@ -357,7 +353,7 @@ def policy_log_prob(mean, log_std, u, bounded: bool) -> torch.Tensor:
     z = (u - mean) * torch.exp(-log_std)
     logp = (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
     if bounded:
-        logp = logp - (2.0 * (LOG2 - u - F.softplus(-2.0 * u))).sum(-1)
+        logp = logp - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
     return logp
 
 
@@ -388,8 +384,7 @@ def soft_value(critics, actor, obs, alpha, num_samples: int) -> torch.Tensor:
 
 
 def soft_values(critics, actor, obs, alpha, num_samples: int, chunk: int = 500, value_fn=soft_value) -> torch.Tensor:
-    """soft_value over `chunk` states at a time (along obs's first dim).
-    Speed: 5-26% of an update (docs/results.md#ppo-speed-devices)."""
+    """soft_value over `chunk` states at a time (speed: 5-26% of an update, docs/results.md#ppo-speed-devices)."""
     return torch.cat([value_fn(critics, actor, part, alpha, num_samples) for part in obs.split(chunk)])
 
 
@@ -420,7 +415,7 @@ def soft_gae(q_taken, alpha_logp, rewards, values, next_values, terminations, do
     if lam == 0.0:
         return q_taken - alpha_logp - values
     deltas = rewards - alpha_logp + gamma * (1.0 - terminations) * next_values - values
-    # the backward recursion runs in NumPy: thousands of tiny torch ops would cost more than the critic pass
+    # the backward recursion runs in NumPy: thousands of tiny torch ops would be slower
     deltas = deltas.cpu().numpy()
     decay = (gamma * lam * (1.0 - dones)).cpu().numpy()
     advantages = np.zeros_like(deltas)
@@ -429,6 +424,17 @@ def soft_gae(q_taken, alpha_logp, rewards, values, next_values, terminations, do
         running = deltas[t] + decay[t] * running
         advantages[t] = running
     return torch.as_tensor(advantages, device=rewards.device)
+
+
+def ppo_policy_loss(newlogp, oldlogp, advantages, clip_coef: float):
+    """Clipped surrogate (Algorithm 1 line 20) on the raw soft advantages: no normalisation (Table 1)."""
+    logratio = newlogp - oldlogp
+    ratio = logratio.exp()
+    loss = torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - logratio).mean()
+        clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean()
+    return loss, approx_kl, clipfrac
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
@@ -457,17 +463,6 @@ def critic_minibatches(buffer_len: int, minibatch_size: int, min_minibatches: in
     if n < min_minibatches:
         return torch.randint(buffer_len, (min_minibatches, minibatch_size), device=device)
     return torch.randperm(buffer_len, device=device)[: n * minibatch_size].reshape(n, minibatch_size)
-
-
-def ppo_policy_loss(newlogp, oldlogp, advantages, clip_coef: float):
-    """Clipped surrogate (Algorithm 1 line 20) on the raw soft advantages: no normalisation (Table 1)."""
-    logratio = newlogp - oldlogp
-    ratio = logratio.exp()
-    loss = torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - clip_coef, 1 + clip_coef)).mean()
-    with torch.no_grad():
-        approx_kl = ((ratio - 1) - logratio).mean()
-        clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean()
-    return loss, approx_kl, clipfrac
 
 
 class ReplayBuffer:
@@ -557,9 +552,10 @@ def actor_pass(agent, D: dict, advantages, args) -> dict:
 
 # ---------------------------------------------------------------- acting, collecting, evaluating
 def collect_rollout(envs, actor, next_obs: np.ndarray, steps_per_env: int, device):
-    """Algorithm 1 lines 3-9. Returns the on-policy batch D as [T, N, ...] tensors, the observation to continue
-    from, and (return, length, env steps into the rollout) of every episode that ended. With SAME_STEP autoreset each
-    stored transition is a real env step, and s' is the true final observation where an episode ended."""
+    """Returns the on-policy batch D as [T, N, ...] tensors, the observation to continue from, and (return,
+    length, env steps into the rollout) of every episode that ended. With SAME_STEP autoreset each
+    stored transition is a real env step, and s' is the true final observation where an episode ended.
+    Algorithm 1 lines 3-9; D also holds each stored sample u_t's policy action x_t and log pi(x_t|s_t)."""
     n = envs.num_envs
     obs_dim, act_dim = next_obs.shape[1], envs.single_action_space.shape[0]
     D = {
@@ -594,7 +590,8 @@ EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with tr
 
 
 def evaluate(actor, eval_env, episodes: int, seed: int) -> list:
-    """Deterministic evaluation, action tanh(mean) rescaled; episode i starts from reset(seed=seed + 10000 + i)."""
+    """Deterministic evaluation, action = tanh(mean) rescaled to the Box, observations as the env gives them;
+    episode i starts from reset(seed=seed + 10000 + i)."""
     policy, returns = NumpyActor(actor), []
     for i in range(episodes):
         obs, _ = eval_env.reset(seed=seed + EVAL_SEED_OFFSET + i)
@@ -616,9 +613,8 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
 
 
 def compiled(fns: tuple, device) -> tuple:
-    """--compile: fns through torch.compile (inductor fuses the elementwise work between the matmuls), ~23 s at each
-    start (speed: docs/results.md#ppo-against-the-authors-code); torch's own draws, so a compiled run departs from an
-    eager one by rounding only. CPU inductor needs a C++ compiler: without one, fns stay eager, with one warning."""
+    """--compile: torch.compile of fns, 1.2-1.5x cheaper updates after ~23 s at each start
+    (docs/results.md#ppo-against-the-authors-code). CPU inductor needs a C++ compiler: else eager, with a warning."""
     from torch._inductor import cpp_builder
 
     if torch.device(device).type == "cpu":
@@ -627,7 +623,7 @@ def compiled(fns: tuple, device) -> tuple:
         except Exception as e:
             print(f"warning: --compile runs eager: {e}", file=sys.stderr)
             return fns
-    # torch's own draws; tanh as Tanh's 2 / (1 + exp(-2x)) - 1, not Sleef's 1-ulp one. For these fns only.
+    # torch's own draws, so a compiled run departs from an eager one by rounding only; tanh in Tanh's form, not Sleef's
     options = {"fallback_random": True, "cpp.use_decompose_tanh": True}
     return tuple(torch.compile(fn, options=options) for fn in fns)
 
@@ -676,8 +672,8 @@ def load_checkpoint(path: str, device):
 
 # ---------------------------------------------------------------- training
 def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
-    """Algorithm 1 for --total-timesteps env steps, from scratch or from resume = (checkpoint, its path) on; a signal
-    in stop (stop_signals()) ends the run after its current update, with a checkpoint."""
+    """Algorithm 1 for --total-timesteps env steps, from scratch or from resume = (checkpoint, its path) on.
+    A signal in stop (stop_signals()) ends the run after its current update, with a checkpoint."""
     run = Run(args, resume, stop)  # the run's name and folder, its counters, writer and checkpoints; seeds every RNG
     envs, eval_env = make_vector_env(args.env_id, args.num_envs), make_eval_env(args, run.name)
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
@@ -699,8 +695,7 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
         run.count(args.num_steps, episodes)
 
         for epoch in range(args.update_epochs):
-            # ---- critic pass over B (Algorithm 1 lines 11-15). N_c is not the paper's: len(B) // minibatch
-            # minibatches, and at least --min-critic-minibatches drawn with replacement while B is small (authors)
+            # ---- critic pass over B (Algorithm 1 lines 11-15), its N_c the authors' (critic_minibatches)
             alpha = log_alpha.detach().exp()  # the temperature in effect: tuned, fixed, or 0 (--no-entropy)
             minibatches = critic_minibatches(len(buffer), args.minibatch_size, args.min_critic_minibatches, device)
             with run.timed("critic"):
@@ -719,8 +714,7 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
                 gae_inputs = (q_taken, alpha_logp, D["rewards"], values, next_values, D["terminations"], D["dones"])
                 advantages = soft_gae(*gae_inputs, args.gamma, args.gae_lambda).reshape(-1)
 
-            # ---- actor pass over D (Algorithm 1 lines 16-21) with the temperature's steps; actor_pass says where
-            # it departs from Algorithm 1
+            # ---- actor pass over D (Algorithm 1 lines 16-21) and the temperature's steps (departures: actor_pass)
             with run.timed("actor"):
                 actor_out = actor_pass(agent, flat, advantages, args)
 
@@ -752,7 +746,6 @@ def train(args: Args, device, resume=None, stop=None) -> SimpleNamespace:
         run.evaluate(lambda: evaluate(actor, eval_env, args.eval_episodes, args.seed))
         run.end_iteration(next_obs)
 
-    # -inf log alpha with --no-entropy: alpha = exp(log alpha) = 0
     return run.finish({"actor": actor.state_dict(), "critics": critics.state_dict(), "log_alpha": log_alpha.detach()})
 
 
