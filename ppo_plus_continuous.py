@@ -230,7 +230,7 @@ class BatchedLayerNorm(nn.Module):
 
 
 class Tanh(nn.Module):
-    """tanh(x) = 2 sigmoid(2x) - 1, within 2e-7 of float64's tanh (speed: 12-14%, docs/results.md#ppo-speed-devices)."""
+    """tanh(x) = 2 sigmoid(2x) - 1 to 2e-7 (speed: 12-14% of an update, docs/results.md#ppo-speed-devices)"""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.compiler.is_compiling():  # inductor writes torch.tanh as the same form, with tanh's backward
@@ -613,8 +613,8 @@ def make_eval_env(args: Args, run_name: str) -> gym.Env:
 
 
 def compiled(fns: tuple, device) -> tuple:
-    """--compile: torch.compile of fns, 1.2-1.5x cheaper updates after ~23 s at each start
-    (docs/results.md#ppo-against-the-authors-code). CPU inductor needs a C++ compiler: else eager, with a warning."""
+    """--compile (its gain and cost: Args.compile): torch.compile of fns. CPU inductor needs a C++ compiler: without
+    one, fns stay eager, with a warning."""
     from torch._inductor import cpp_builder
 
     if torch.device(device).type == "cpu":
