@@ -345,7 +345,8 @@ def final_returns(runs: Dict[Tuple[str, str, int], Run]) -> Dict[Tuple[str, str]
 
 def normalise(finals: Dict[Tuple[str, str], Dict[int, Tuple[int, float]]]):
     """Per env, (x - min) / (max - min) over the final returns of all runs of all exps in that env. An env where
-    all final returns are equal gets 0.0 for every run. -> ({(env, exp): array of scores}, [degenerate envs])."""
+    all final returns are equal (one run, say) gets 0.0 for every run.
+    -> ({(env, exp): array of scores}, [degenerate envs])."""
     scores, degenerate = {}, []
     for env in sorted({env for env, _ in finals}):
         pooled = [v for (e, _), seeds in finals.items() if e == env for _, v in seeds.values()]
@@ -523,7 +524,10 @@ def write_table(
         f"An exp is aggregated over the envs it has runs in (`envs`)."
     )
     if degenerate:
-        caption += f" All final returns are equal in {', '.join(degenerate)}: every run there scores 0.0."
+        caption += (
+            f" The final returns have no spread in {', '.join(degenerate)} (one run, or equal values): "
+            "every run there scores 0.0."
+        )
     lines += ["", "## Aggregate over envs", "", caption, ""]
     lines += md_table(["exp", "IQM", "95% CI", "mean", "envs", "runs"], rows)
     lines += ["", "## Runs", ""] + runs_table(runs, key, last, checkouts or {})

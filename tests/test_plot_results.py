@@ -265,7 +265,7 @@ def test_degenerate_aggregate_gives_na(tmp_path):
     assert agg["b"]["low"] is None
     # a: Hopper scores 0, 1; Ant 0, 0 -> IQM of [0, 0, 0, 1] = 0; the CI is computable (not all equal)
     assert cells[("a", "IQM")] == "0.000" and cells[("a", "95% CI")] != "n/a"
-    assert "every run there scores 0.0" in text and "Ant-v5" in text
+    assert "no spread in Ant-v5 (one run, or equal values): every run there scores 0.0" in text
     assert table_cells(text, "| exp | Hopper-v5 | Ant-v5 |")[("b", "Ant-v5")] == "-"  # Figure 4's order
 
 
