@@ -726,6 +726,13 @@ def wait_for_array(job, env, timeout=300):
     return {int(f["ArrayTaskId"]): (f["JobState"], f["ExitCode"]) for f in fields}
 
 
+def slurmctld_log(env, lines=40):
+    """The last lines of the test cluster's slurmctld log (beside its slurm.conf), for a failure's message: why
+    Slurm started, requeued or held a job."""
+    log = Path(env["SLURM_CONF"]).parent / "slurmctld.log"
+    return "--- slurmctld.log:\n" + "\n".join(log.read_text().splitlines()[-lines:]) if log.exists() else ""
+
+
 def submit(env, *args):
     res = bench(*args, env=env, timeout=120)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -806,7 +813,9 @@ def test_a_task_at_its_time_limit_checkpoints_is_requeued_and_resumes_on_a_real_
     """--time 1 (Slurm's least) with --signal-lead 10: Slurm sends USR1 20 to 50 s into each start (it checks every
     30 s), so a start trains for at most about 45 s, and this run (60 s of training on 2 idle cores here, longer
     under load) is cut at least once: it checkpoints, the task requeues itself, and the requeued task resumes it,
-    until it finishes with .done, each step logged once."""
+    until it finishes with .done, each step logged once. Slurm's Restarts also counts the requeues Slurm makes on
+    its own: a start that never ran the script (CI saw Restarts=3 beside one requeue of the task's; with cred_expire
+    at 10 s a loaded slurmd may refuse a requeued start), so the starts are counted from the log."""
     out, budget = tmp_path / "sweep", 30000
     flags = (
         "-- --num-steps 200 --minibatch-size 50 --buffer-size 400 --update-epochs 2 --num-action-samples 2 "
@@ -819,28 +828,27 @@ def test_a_task_at_its_time_limit_checkpoints_is_requeued_and_resumes_on_a_real_
     assert wait_for_array(job, slurm, timeout=900) == {1: ("COMPLETED", "0:0")}, printed
     shown = subprocess.run(["scontrol", "-o", "show", "job", job], capture_output=True, text=True, env=slurm).stdout
     restarts = int(re.search(r"\bRestarts=(\d+)", shown).group(1))
-    assert restarts >= 1, "the run finished before the time limit's signal: give it a larger budget"
     [run] = (out / "runs").iterdir()
     base = out / "logs" / "ppo_plus" / "Hopper-v5__1"
     assert base.with_suffix(".done").read_text() == manifest_commands(folder)[0] + "\n"
     assert not (run / "checkpoint.pt").exists()
     log = base.with_suffix(".log").read_text().splitlines()
-    # each start but the last was stopped by the signal and requeued, and each start but the first resumed
+    # each start but the last was stopped (by the signal, or by Slurm's own requeue) and each start but the first
+    # resumed where the one before it stopped; the task requeued itself only right after its run had stopped
     stops = [int(ln.split()[5].rstrip(":")) for ln in log if ln.startswith("stopped by SIGTERM at step ")]
-    requeued = [
-        ln for ln in log if ln.startswith(f"# the time limit is near (--signal-lead): requeued as Slurm job {job}_1")
-    ]
+    note = f"# the time limit is near (--signal-lead): requeued as Slurm job {job}_1"
+    requeued = [i for i, ln in enumerate(log) if ln.startswith(note)]
     resumes = [int(ln.split()[-1]) for ln in log if ln.startswith(f"resuming runs/{run.name} at step ")]
-    assert len(stops) == len(requeued) == len(resumes) == restarts and stops == resumes
-    assert (
-        sum(ln.startswith(f"# resuming runs/{run.name} in {out} on localhost, Slurm job {job}_1 ") for ln in log)
-        == restarts
-    )
+    assert requeued, "the run finished before the time limit's signal: give it a larger budget"
+    assert all(log[i - 1].startswith("stopped by SIGTERM at step ") for i in requeued)
+    assert len(requeued) <= len(stops) == len(resumes) <= restarts and stops == resumes, slurmctld_log(slurm)
+    header = f"# resuming runs/{run.name} in {out} on localhost, Slurm job {job}_1 "
+    assert sum(ln.startswith(header) for ln in log) == len(resumes)
     assert stops == sorted(stops) and 0 < stops[0] and stops[-1] < budget
     # the tensorboard events, as tensorboard reads them: each evaluation and each update's step exactly once
     scalars = read_scalars(run)
     assert [step for step, _ in scalars["eval/episodic_return"]] == list(range(5000, budget + 1, 5000))
     assert [step for step, _ in scalars["losses/policy_loss"]] == list(range(200, budget + 1, 200))
     task_out = (folder / f"task-{job}_1.out").read_text()  # appended to by every start
-    assert task_out.count("resume ppo_plus Hopper-v5 seed 1 from") == restarts
+    assert task_out.count("resume ppo_plus Hopper-v5 seed 1 from") == len(resumes)
     assert task_out.splitlines()[-1].startswith("[1/1] done  ppo_plus Hopper-v5 seed 1")
